@@ -1,0 +1,399 @@
+"""The generic drive model: stack every wheel's constraint rows, solve forward and inverse kinematics.
+
+Forward kinematics (wheel speeds ψ̇, measured steering → body twist ξ̇_R) solves the stacked system
+
+    [ J_measured(β) ]            [ r·cos γ · ψ̇ ]
+    [ C_fixed+steer(β) ] ξ̇_R  =  [      0      ]
+
+in the least-squares sense. The residual ‖A·ξ̇ − b‖ says how inconsistent the wheels are (m/s): zero for
+slip-free feedback, the raw material of the slip checks. Castor and spherical wheels are passive and
+add no rows; skid wheels add their rolling rows only (their sliding is by design).
+
+Inverse kinematics (ξ̇_R → each wheel) is per wheel: the rolling row gives ψ̇, a steerable wheel's β comes
+from its sliding row (the seed's atan2 formula), a castor's β̇ from its sliding row.
+
+Degrees (seed, "Maneuverability of AMRs"), with S the sliding rows of fixed and steerable wheels:
+    mobility       f_m = 3 − rank(S(β*))
+    steerability   f_s = rank(S'(β*)), S' = the steerable wheels' rows, at most the number of
+                   independent steering inputs (a coupled pair, as in Ackermann or synchro, is one)
+    maneuverability f_M = f_m + f_s
+β* is a generic steering configuration that allows motion (some twist satisfies every constraint), as
+the theory assumes: rank(S) is evaluated there, not at an arbitrary, self-locking β.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+from amrbridge.kinematics.wheels import (
+    CONSTRAINING,
+    EPS,
+    Wheel,
+    WheelType,
+    beta_from_heading,
+    contact_velocity,
+    heading_from_beta,
+    rolling_gain,
+    rolling_row,
+    sliding_row,
+    wrap_angle,
+)
+
+
+class Coupling(Enum):
+    """How a group of steerable wheels is linked mechanically (one steering input for the group)."""
+
+    #: Linkage keeps each wheel normal to the line to one ICR (Ackermann): no extra body constraint.
+    ACKERMANN = "ackermann"
+    #: All wheels turn together and stay parallel (synchro drive): the body cannot rotate.
+    PARALLEL = "parallel"
+
+
+@dataclass(frozen=True)
+class SteeringGroup:
+    coupling: Coupling
+    wheels: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class Degrees:
+    mobility: int
+    steerability: int
+    maneuverability: int
+
+
+@dataclass(frozen=True)
+class ForwardResult:
+    """Body twist from wheel feedback.
+
+    Attributes:
+        twist: (vx, vy, wz) [m/s, m/s, rad/s] in the robot frame.
+        residual: ‖A·ξ̇ − b‖ over all rows [m/s]; 0 for consistent feedback.
+        wheel_residuals: per wheel, the norm of its rows' residuals [m/s] (which wheel disagrees).
+        rank: rank of the stacked system; < 3 means part of the twist is unobservable (set to 0).
+    """
+
+    twist: np.ndarray
+    residual: float
+    wheel_residuals: np.ndarray
+    rank: int
+
+
+@dataclass(frozen=True)
+class InverseResult:
+    """Wheel commands for a body twist.
+
+    Attributes:
+        wheel_speeds: ψ̇ per wheel, in wheel order [rad/s].
+        steering: heading per steerable wheel, in order [rad] (after the flip rule).
+        castor_rates: β̇ per castor wheel, in order [rad/s].
+        sliding_residual: ‖C_fixed·ξ̇‖ plus coupling violations [m/s, rad/s]: > 0 means the twist breaks
+            a sliding constraint of this drive (infeasible: the wheels would slip).
+    """
+
+    wheel_speeds: np.ndarray
+    steering: np.ndarray
+    castor_rates: np.ndarray
+    sliding_residual: float
+
+
+def _rank(m: np.ndarray) -> int:
+    if m.size == 0:
+        return 0
+    return int(np.linalg.matrix_rank(m, tol=1e-7))
+
+
+def _null_space(m: np.ndarray) -> np.ndarray:
+    """Orthonormal basis (3×k) of the null space of m (rows of length 3)."""
+    if m.size == 0:
+        return np.eye(3)
+    _, s, vt = np.linalg.svd(m)
+    rank = int((s > 1e-7).sum())
+    return vt[rank:].T
+
+
+@dataclass(frozen=True)
+class DriveModel:
+    """A drive as a list of wheels plus steering couplings. Geometry is fixed at construction.
+
+    Wheel order is the order of ``wheels`` everywhere (speed arrays, CAN mapping, status). Steering
+    arrays list the steerable wheels only, in that same order; castor arrays the castors.
+    """
+
+    wheels: tuple[Wheel, ...]
+    groups: tuple[SteeringGroup, ...] = ()
+    name: str = "generic"
+    # Precomputed at construction (derived state, not parameters).
+    _steer_idx: tuple[int, ...] = field(init=False, repr=False)
+    _castor_idx: tuple[int, ...] = field(init=False, repr=False)
+    _fixed_pinv: np.ndarray | None = field(init=False, repr=False)
+    _fixed_a: np.ndarray | None = field(init=False, repr=False)
+    _fixed_rows: tuple[tuple[int, int], ...] = field(init=False, repr=False)
+    _constraint: np.ndarray = field(init=False, repr=False)
+    _projector: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if not self.wheels:
+            raise ValueError("a drive needs at least one wheel")
+        names = [w.name for w in self.wheels]
+        if len(set(names)) != len(names):
+            raise ValueError(f"wheel names must be unique, got {names}")
+        by_name = {w.name: w for w in self.wheels}
+        seen: set[str] = set()
+        for g in self.groups:
+            for n in g.wheels:
+                if n not in by_name:
+                    raise ValueError(f"steering group names unknown wheel {n!r}")
+                if by_name[n].type is not WheelType.STEERABLE:
+                    raise ValueError(f"steering group wheel {n!r} is not steerable")
+                if n in seen:
+                    raise ValueError(f"wheel {n!r} is in two steering groups")
+                seen.add(n)
+        set_ = object.__setattr__
+        set_(self, "_steer_idx", tuple(i for i, w in enumerate(self.wheels) if w.type is WheelType.STEERABLE))
+        set_(self, "_castor_idx", tuple(i for i, w in enumerate(self.wheels) if w.type is WheelType.CASTOR))
+        # Body constraints that no steering can meet: fixed wheels' sliding rows, and for a parallel
+        # group "no rotation" (parallel wheels at different places cannot share an ICR at finite range).
+        rows = [_model_sliding_row(w) for w in self.wheels if w.type is WheelType.FIXED]
+        if any(g.coupling is Coupling.PARALLEL and len(g.wheels) > 1 for g in self.groups):
+            rows.append(np.array([0.0, 0.0, 1.0]))
+        constraint = np.array(rows) if rows else np.zeros((0, 3))
+        set_(self, "_constraint", constraint)
+        basis = _null_space(constraint)
+        set_(self, "_projector", basis @ basis.T)
+        if self._steer_idx or any(w.type is WheelType.CASTOR and w.measured for w in self.wheels):
+            set_(self, "_fixed_a", None)
+            set_(self, "_fixed_pinv", None)
+            set_(self, "_fixed_rows", ())
+        else:
+            a, owners = self._stack(np.zeros(0))
+            set_(self, "_fixed_a", a)
+            set_(self, "_fixed_pinv", np.linalg.pinv(a, rcond=1e-9))
+            set_(self, "_fixed_rows", owners)
+
+    # ------------------------------------------------------------------ structure
+
+    @property
+    def n_wheels(self) -> int:
+        return len(self.wheels)
+
+    @property
+    def steerable(self) -> tuple[Wheel, ...]:
+        return tuple(self.wheels[i] for i in self._steer_idx)
+
+    @property
+    def castors(self) -> tuple[Wheel, ...]:
+        return tuple(self.wheels[i] for i in self._castor_idx)
+
+    @property
+    def wheel_names(self) -> tuple[str, ...]:
+        return tuple(w.name for w in self.wheels)
+
+    def default_steering(self) -> np.ndarray:
+        """Headings of the steerable wheels at their configured β [rad]."""
+        return np.array([w.heading for w in self.steerable])
+
+    def _betas(self, steering: np.ndarray | None) -> list[float]:
+        """β per wheel: steerable wheels from the given headings, the rest as configured."""
+        betas = [w.beta for w in self.wheels]
+        if steering is not None and len(self._steer_idx):
+            for k, i in enumerate(self._steer_idx):
+                betas[i] = beta_from_heading(self.wheels[i].alpha, float(steering[k]))
+        return betas
+
+    def _stack(self, steering: np.ndarray | None, castor_betas: np.ndarray | None = None):
+        """Rows of the forward system and, per row, (wheel index, 0 = rolling | 1 = sliding)."""
+        betas = self._betas(steering)
+        if castor_betas is not None:
+            for k, i in enumerate(self._castor_idx):
+                betas[i] = float(castor_betas[k])
+        rows: list[np.ndarray] = []
+        owners: list[tuple[int, int]] = []
+        for i, w in enumerate(self.wheels):
+            if w.type is WheelType.SPHERICAL:
+                continue
+            if w.measured and (w.type is not WheelType.CASTOR or castor_betas is not None):
+                rows.append(rolling_row(w, betas[i]))
+                owners.append((i, 0))
+            if w.type in CONSTRAINING:
+                rows.append(_model_sliding_row(w, betas[i]))
+                owners.append((i, 1))
+        return np.array(rows).reshape(-1, 3), tuple(owners)
+
+    # ------------------------------------------------------------------ forward
+
+    def forward(self, wheel_speeds: Sequence[float] | np.ndarray, steering: Sequence[float] | None = None,
+                weights: Sequence[float] | None = None,
+                castor_angles: Sequence[float] | None = None) -> ForwardResult:
+        """Body twist from wheel speeds ψ̇ [rad/s] (one per wheel; unmeasured wheels are ignored) and the
+        measured headings of the steerable wheels [rad]. ``weights`` (one per wheel, ≥ 0) down-weights
+        wheels, e.g. one flagged as slipping. ``castor_angles`` (β of each castor) lets measured castors
+        contribute their rolling rows.
+
+        Raises:
+            ValueError: wrong array lengths.
+        """
+        speeds = np.asarray(wheel_speeds, dtype=float)
+        if speeds.shape != (self.n_wheels,):
+            raise ValueError(f"expected {self.n_wheels} wheel speeds, got shape {speeds.shape}")
+        steer = None
+        if self._steer_idx:
+            steer = self.default_steering() if steering is None else np.asarray(steering, dtype=float)
+            if steer.shape != (len(self._steer_idx),):
+                raise ValueError(f"expected {len(self._steer_idx)} steering angles, got shape {steer.shape}")
+        cb = None if castor_angles is None else np.asarray(castor_angles, dtype=float)
+        if self._fixed_a is not None and weights is None and cb is None:
+            a, pinv, owners = self._fixed_a, self._fixed_pinv, self._fixed_rows
+        else:
+            a, owners = self._stack(steer, cb)
+            pinv = None
+        b = np.array([rolling_gain(self.wheels[i]) * speeds[i] if kind == 0 else 0.0 for i, kind in owners])
+        if weights is not None:
+            wts = np.asarray(weights, dtype=float)
+            if wts.shape != (self.n_wheels,) or (wts < 0).any():
+                raise ValueError(f"expected {self.n_wheels} non-negative weights, got {weights!r}")
+            sw = np.sqrt(np.array([wts[i] for i, _ in owners]))
+            aw, bw = a * sw[:, None], b * sw
+            twist = np.linalg.pinv(aw, rcond=1e-9) @ bw
+        elif pinv is not None:
+            twist = pinv @ b
+        else:
+            twist = np.linalg.pinv(a, rcond=1e-9) @ b
+        res = a @ twist - b
+        per_wheel = np.zeros(self.n_wheels)
+        for (i, _), r in zip(owners, res, strict=True):
+            per_wheel[i] += r * r
+        return ForwardResult(twist=twist, residual=float(np.sqrt(res @ res)),
+                             wheel_residuals=np.sqrt(per_wheel), rank=_rank(a))
+
+    # ------------------------------------------------------------------ inverse
+
+    def inverse(self, twist: Sequence[float] | np.ndarray, steering: Sequence[float] | None = None,
+                castor_angles: Sequence[float] | None = None) -> InverseResult:
+        """Wheel speeds, steering headings and castor rates for a body twist (vx, vy, wz).
+
+        ``steering`` holds the current headings of the steerable wheels (default: as configured). Each
+        steerable wheel takes the seed's atan2 angle or the same angle + π with the speed reversed,
+        whichever is nearer its current heading, so it never turns more than 90°. When the wheel's mount
+        point does not move, it keeps its heading. ``castor_angles`` is the current β of each castor.
+        """
+        xi = np.asarray(twist, dtype=float)
+        if xi.shape != (3,):
+            raise ValueError(f"twist must be (vx, vy, wz), got shape {xi.shape}")
+        current = self.default_steering() if steering is None else np.asarray(steering, dtype=float)
+        if current.shape != (len(self._steer_idx),):
+            raise ValueError(f"expected {len(self._steer_idx)} steering angles, got shape {current.shape}")
+        cb = (np.array([w.beta for w in self.castors]) if castor_angles is None
+              else np.asarray(castor_angles, dtype=float))
+        speeds = np.zeros(self.n_wheels)
+        headings = np.zeros(len(self._steer_idx))
+        rates = np.zeros(len(self._castor_idx))
+        k_s = k_c = 0
+        for i, w in enumerate(self.wheels):
+            if w.type is WheelType.STEERABLE:
+                heading = steer_heading(w, xi, float(current[k_s]))
+                headings[k_s] = heading
+                beta = beta_from_heading(w.alpha, heading)
+                speeds[i] = float(rolling_row(w, beta) @ xi) / w.radius
+                k_s += 1
+            elif w.type is WheelType.CASTOR:
+                beta = float(cb[k_c])
+                speeds[i] = float(rolling_row(w, beta) @ xi) / w.radius
+                rates[k_c] = -float(sliding_row(w, beta) @ xi) / w.offset
+                k_c += 1
+            elif w.type is WheelType.SPHERICAL:
+                vx, vy = contact_velocity(w, xi)
+                speeds[i] = math.hypot(vx, vy) / w.radius
+            else:  # fixed, swedish
+                speeds[i] = float(rolling_row(w) @ xi) / rolling_gain(w)
+        return InverseResult(wheel_speeds=speeds, steering=headings, castor_rates=rates,
+                             sliding_residual=self.infeasibility(xi))
+
+    # ------------------------------------------------------------------ feasibility
+
+    def infeasibility(self, twist: Sequence[float] | np.ndarray) -> float:
+        """How far a twist breaks the drive's sliding constraints: ‖C·ξ̇‖, C the rows no steering can
+        satisfy (fixed wheels, a parallel steering group's "no rotation"). 0 for a feasible twist."""
+        if self._constraint.size == 0:
+            return 0.0
+        r = self._constraint @ np.asarray(twist, dtype=float)
+        return float(np.sqrt(r @ r))
+
+    def project_feasible(self, twist: Sequence[float] | np.ndarray) -> np.ndarray:
+        """The nearest twist (Euclidean in (vx, vy, wz)) that meets every sliding constraint."""
+        return self._projector @ np.asarray(twist, dtype=float)
+
+    # ------------------------------------------------------------------ degrees
+
+    def steering_inputs(self) -> int:
+        """Independent steering inputs: one per coupled group, one per other steerable wheel."""
+        grouped = {n for g in self.groups for n in g.wheels}
+        free = sum(1 for w in self.steerable if w.name not in grouped)
+        return free + len(self.groups)
+
+    def degrees(self) -> Degrees:
+        """f_m, f_s, f_M at a generic steering configuration that allows motion (module docstring).
+
+        Uses the true geometry of every wheel, skid wheels included: a skid-steer robot really has
+        f_m = 1 (it can only roll straight without skidding), whatever its odometry model assumes.
+        """
+        s_fixed = np.array([sliding_row(w) for w in self.wheels if w.type is WheelType.FIXED]).reshape(-1, 3)
+        if not self._steer_idx:
+            return _degrees(s_fixed, np.zeros((0, 3)), 0)
+        motion = s_fixed
+        if any(g.coupling is Coupling.PARALLEL and len(g.wheels) > 1 for g in self.groups):
+            motion = np.vstack([s_fixed, [0.0, 0.0, 1.0]])
+        basis = _null_space(motion)
+        if basis.shape[1] == 0:  # the fixed wheels alone lock the body: steering changes nothing
+            return _degrees(s_fixed, np.zeros((0, 3)), 0)
+        rng = np.random.default_rng(20260)
+        best: Degrees | None = None
+        for _ in range(5):  # a few generic twists guard against an unlucky draw (ICR on a wheel)
+            xi = basis @ rng.normal(size=basis.shape[1])
+            betas = self._betas(self.inverse(xi, steering=np.zeros(len(self._steer_idx))).steering)
+            s_steer = np.array([sliding_row(self.wheels[i], betas[i]) for i in self._steer_idx])
+            d = _degrees(np.vstack([s_fixed, s_steer]), s_steer, self.steering_inputs())
+            if best is None or d.maneuverability > best.maneuverability:
+                best = d
+        return best  # type: ignore[return-value]
+
+
+def _degrees(s_full: np.ndarray, s_steer: np.ndarray, inputs: int) -> Degrees:
+    f_m = 3 - _rank(s_full)
+    f_s = min(_rank(s_steer), inputs)
+    return Degrees(mobility=f_m, steerability=f_s, maneuverability=f_m + f_s)
+
+
+def _model_sliding_row(w: Wheel, beta: float | None = None) -> np.ndarray:
+    """Sliding row as forward kinematics and feasibility use it. A skid wheel slides sideways whenever the
+    robot turns, so it stands in as if mounted on the y axis through P: the usual skid-steer model with
+    the ICR on that axis (no lateral velocity at P, rotation unconstrained)."""
+    row = sliding_row(w, beta)
+    if w.skid:
+        row[2] = 0.0
+    return row
+
+
+def steer_heading(w: Wheel, twist: np.ndarray, current_heading: float) -> float:
+    """Heading for steerable wheel ``w`` under ``twist``: the seed's
+
+        β = atan2( cos α·ẋ + sin α·ẏ,  sin α·ẋ − cos α·ẏ − l·θ̇ )
+
+    (sliding constraint = 0, rolling speed ≥ 0), or β + π with the speed reversed, whichever heading is
+    nearer ``current_heading``. Keeps ``current_heading`` when the mount point does not move.
+    """
+    xd, yd, td = float(twist[0]), float(twist[1]), float(twist[2])
+    ca, sa = math.cos(w.alpha), math.sin(w.alpha)
+    num = ca * xd + sa * yd
+    den = sa * xd - ca * yd - w.l * td
+    if math.hypot(num, den) < EPS:
+        return current_heading
+    h = heading_from_beta(w.alpha, math.atan2(num, den))
+    if abs(wrap_angle(h - current_heading)) > math.pi / 2:
+        h = wrap_angle(h + math.pi)
+    return h
