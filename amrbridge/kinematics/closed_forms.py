@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import math
 
-from amrbridge.kinematics.wheels import EPS
-
 
 # ---------------------------------------------------------------- differential
 def differential_forward(psi_left: float, psi_right: float, r: float, d: float) -> tuple[float, float, float]:
@@ -114,8 +112,8 @@ def ackermann(v_d: float, delta: float, l: float, d: float) -> tuple[float, floa
     # √((ϱ ∓ h)² + l²)·|t|/l = √((1 ∓ h·t/l)² + t²)
     v_lf = v_d * math.hypot(1 - h * t / l, t)
     v_rf = v_d * math.hypot(1 + h * t / l, t)
-    delta_l = math.atan2(l * t, l - h * t) if abs(t) > EPS else 0.0
-    delta_r = math.atan2(l * t, l + h * t) if abs(t) > EPS else 0.0
+    delta_l = math.atan2(l * t, l - h * t)
+    delta_r = math.atan2(l * t, l + h * t)
     return v_lr, v_rr, v_lf, v_rf, delta_l, delta_r
 
 
