@@ -1,5 +1,5 @@
-"""Each named drive: the seed's closed form (as corrected in closed_forms.py) against the generic model, to 1e-9
-over random parameters and inputs."""
+"""Each named drive: the seed's closed form (as corrected in closed_forms.py) against the generic model,
+to 1e-9 over random parameters and inputs."""
 
 import math
 
@@ -52,7 +52,7 @@ def test_mecanum(r, base, track, vx, vy, wz):
 def test_mecanum_priamos_parameters_and_seed_sign_error():
     # PRIAMOS: α = 45°, 135°, −135°, −45°; β = 45°, −45°, 225°, 135°; γ = −45°, 45°, −45°, 45°.
     model = drives.mecanum(0.1, 1.0, 1.0)
-    deg = [(round(math.degrees(w.alpha)), round(math.degrees(wrap_angle(w.beta))), round(math.degrees(w.gamma)))
+    deg = [tuple(round(math.degrees(wrap_angle(a))) for a in (w.alpha, w.beta, w.gamma))
            for w in model.wheels]
     assert deg == [(45, 45, -45), (135, -45, 45), (-135, -135, -45), (-45, 135, 45)]  # 225° ≡ −135°
     # Right wheels forward, left wheels backward must turn the robot counter-clockwise (θ̇ > 0).

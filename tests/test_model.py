@@ -31,7 +31,8 @@ def test_seed_differential_example():
     fk = model.forward([2.0, 4.0])
     np.testing.assert_allclose(fk.twist, [3.0, 0.0, 1.0], atol=1e-12)
     theta = math.pi / 2
-    r_inv = np.array([[math.cos(theta), -math.sin(theta), 0], [math.sin(theta), math.cos(theta), 0], [0, 0, 1]])
+    c, s = math.cos(theta), math.sin(theta)
+    r_inv = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
     np.testing.assert_allclose(r_inv @ fk.twist, [0.0, 3.0, 1.0], atol=1e-12)
     assert fk.residual < 1e-12 and fk.rank == 3
 
@@ -143,7 +144,8 @@ def _generic_tables():
             ("two-steer", two_steer, (1, 2, 3))]
 
 
-@pytest.mark.parametrize("name, model, expected", _generic_tables(), ids=lambda x: x if isinstance(x, str) else "")
+@pytest.mark.parametrize("name, model, expected", _generic_tables(),
+                         ids=lambda x: x if isinstance(x, str) else "")
 def test_seed_maneuverability_table(name, model, expected):
     d = model.degrees()
     assert (d.mobility, d.steerability, d.maneuverability) == expected

@@ -102,7 +102,7 @@ def test_castor_sliding_includes_body_rotation(alpha, beta0, l, dc, vx, vy, wz):
         return np.array([ax + dc * math.cos(heading), ay + dc * math.sin(heading)]), heading
 
     h = 1e-6
-    (c1, _), (c0, head0), (c2, _) = contact_world(h), contact_world(0.0), contact_world(-h)
+    (c1, _), (_, head0), (c2, _) = contact_world(h), contact_world(0.0), contact_world(-h)
     v_c = (c1 - c2) / (2 * h)
     sideways = v_c @ rolling_dir(head0 + math.pi / 2)
     assert abs(sideways) < 1e-5

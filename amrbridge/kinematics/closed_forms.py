@@ -95,7 +95,7 @@ def synchro(vx: float, vy: float, r: float) -> tuple[float, float]:
 
 
 # ---------------------------------------------------------------- Ackermann
-def ackermann(v_d: float, delta: float, l: float, d: float) -> tuple[float, float, float, float, float, float]:
+def ackermann(v_d: float, delta: float, l: float, d: float) -> tuple[float, ...]:
     """Seed: ϱ = l/tan δ; v_lr = (ϱ − d/2)/ϱ·v_D; v_rr = (ϱ + d/2)/ϱ·v_D;
     v_lf = √((ϱ − d/2)² + l²)·|tan δ|/l·v_D; v_rf = √((ϱ + d/2)² + l²)·|tan δ|/l·v_D.
 
