@@ -1,0 +1,458 @@
+"""Wire formats on the Zenoh side: pure functions, no sessions, no zenoh import.
+
+Outgoing:
+
+* pose JSON (:func:`encode_pose_json`), status / wheels / anything JSON (:func:`encode_json`), the
+  effective configuration (:func:`encode_effective_config`): compact UTF-8, non-finite floats as ``null``;
+* ``nav_msgs/msg/Odometry`` as ROS 2 CDR (:class:`OdometryEncoder`, :func:`encode_odometry_cdr`).
+
+Incoming:
+
+* ``cmd_vel`` as JSON ``{"vx":…, "vy":…, "wz":…}`` or ``geometry_msgs/msg/Twist`` CDR
+  (:func:`decode_cmd_vel`), with the encoding passed as a string (``str(sample.encoding)``);
+* e-stop (:func:`decode_estop`): any sample engages, only exactly ``{"clear": true}`` clears.
+
+Every decode failure is a :class:`PayloadError` (a :class:`~amrbridge.errors.ProtocolError`) whose
+``reason`` is one of :data:`REASONS`.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import math
+import struct
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields, is_dataclass
+from functools import lru_cache
+from pathlib import PurePath
+from typing import Any
+
+from amrbridge.errors import ConfigError, ProtocolError
+
+__all__ = [
+    "CDR_BE_HEADER",
+    "CDR_LE_HEADER",
+    "CMD_VEL_MAX_BYTES",
+    "REASONS",
+    "TWIST_CDR_SIZE",
+    "Command",
+    "EstopAction",
+    "OdometryEncoder",
+    "PayloadError",
+    "decode_cmd_vel",
+    "decode_estop",
+    "decode_twist_cdr",
+    "encode_effective_config",
+    "encode_json",
+    "encode_odometry_cdr",
+    "encode_pose_json",
+    "encode_twist_cdr",
+    "encoding_kind",
+    "stamp_to_ros",
+    "yaw_to_quaternion",
+]
+
+CDR_LE_HEADER = b"\x00\x01\x00\x00"  # CDR, little-endian, options 0 (what ROS 2 sends)
+CDR_BE_HEADER = b"\x00\x00\x00\x00"  # CDR, big-endian
+TWIST_CDR_SIZE = 4 + 6 * 8  # header + linear xyz + angular xyz, float64 each
+CMD_VEL_MAX_BYTES = 4096
+
+REASONS = frozenset({"too_large", "not_json", "schema", "not_finite", "cdr", "encoding"})
+
+ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
+TWIST_TYPE = "geometry_msgs/msg/Twist"
+
+# Encodings as zenoh 1.x prints them (str(zenoh.Encoding.X)); a ";schema" suffix is ignored.
+_JSON_ENCODINGS = frozenset({"application/json", "text/json", "text/plain", "zenoh/string"})
+_CDR_ENCODINGS = frozenset({"application/cdr"})
+_UNSET_ENCODINGS = frozenset({"", "zenoh/bytes", "application/octet-stream"})
+
+_TWIST_LE = struct.Struct("<6d")
+_TWIST_BE = struct.Struct(">6d")
+_AXES = ("vx", "vy", "wz")
+
+
+class PayloadError(ProtocolError):
+    """A Zenoh payload that does not decode. ``reason`` is a short machine word (see :data:`REASONS`)."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        assert reason in REASONS, reason
+        self.reason = reason
+        super().__init__(f"{reason}: {message}")
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    """A velocity command in the robot frame: m/s, m/s, rad/s. Always finite."""
+
+    vx: float = 0.0
+    vy: float = 0.0
+    wz: float = 0.0
+
+
+class EstopAction(enum.Enum):
+    ENGAGE = "engage"
+    CLEAR = "clear"
+
+
+# --------------------------------------------------------------------------- encodings
+
+def encoding_kind(encoding: str | None) -> str:
+    """``"json"``, ``"cdr"``, ``"unset"`` (zenoh's default, sniff the bytes) or ``"other"``."""
+    if encoding is None:
+        return "unset"
+    base = encoding.split(";", 1)[0].strip().lower()
+    if base in _UNSET_ENCODINGS:
+        return "unset"
+    if base in _JSON_ENCODINGS:
+        return "json"
+    if base in _CDR_ENCODINGS:
+        return "cdr"
+    return "other"
+
+
+def _looks_like_twist_cdr(payload: bytes) -> bool:
+    return len(payload) == TWIST_CDR_SIZE and payload[:4] in (CDR_LE_HEADER, CDR_BE_HEADER)
+
+
+# --------------------------------------------------------------------------- JSON out
+
+def _clean(obj: Any) -> Any:
+    """JSON-ready copy of *obj*: non-finite floats → None, tuples/sets → lists, dataclasses → dicts."""
+    if obj is None or isinstance(obj, bool | int | str):
+        return obj
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, Mapping):
+        return {str(k.value if isinstance(k, enum.Enum) else k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, set | frozenset):
+        return sorted((_clean(v) for v in obj), key=repr)
+    if isinstance(obj, enum.Enum):
+        return _clean(obj.value)
+    if isinstance(obj, PurePath):
+        return str(obj)
+    if is_dataclass(obj) and not isinstance(obj, type):
+        as_dict = getattr(obj, "as_dict", None)
+        if callable(as_dict):
+            return _clean(as_dict())
+        return {f.name: _clean(getattr(obj, f.name)) for f in fields(obj) if f.repr}
+    if hasattr(obj, "tolist"):  # numpy arrays and scalars
+        return _clean(obj.tolist())
+    if isinstance(obj, bytes | bytearray | memoryview):
+        return bytes(obj).hex()
+    raise TypeError(f"cannot encode {type(obj).__name__} as JSON")
+
+
+def encode_json(obj: Any, *, sort_keys: bool = False) -> bytes:
+    """Compact UTF-8 JSON; NaN and ±inf become ``null`` (JSON has no such numbers)."""
+    return json.dumps(_clean(obj), separators=(",", ":"), allow_nan=False, ensure_ascii=False,
+                      sort_keys=sort_keys).encode()
+
+
+def _finite(value: float) -> float | None:
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def encode_pose_json(stamp: float, seq: int, x: float, y: float, theta: float,
+                     vx: float, vy: float, wz: float) -> bytes:
+    """``{"stamp":s,"seq":n,"x":…,"y":…,"theta":…,"vx":…,"vy":…,"wz":…}`` (non-finite → null)."""
+    return json.dumps(
+        {"stamp": _finite(stamp), "seq": int(seq), "x": _finite(x), "y": _finite(y), "theta": _finite(theta),
+         "vx": _finite(vx), "vy": _finite(vy), "wz": _finite(wz)},
+        separators=(",", ":"), allow_nan=False).encode()
+
+
+_SECRET_WORDS = ("password", "passwd", "secret", "token", "private_key", "credential")
+
+
+def _redact(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: "***" if v is not None and any(w in str(k).lower() for w in _SECRET_WORDS) else _redact(v)
+                for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_redact(v) for v in obj]
+    return obj
+
+
+def encode_effective_config(config: Any) -> bytes:
+    """The configuration in force as JSON (sorted keys; values of secret-looking keys become ``"***"``).
+
+    *config* may be a mapping, a dataclass (its ``as_dict()`` if it has one), or nested mixes of both.
+    """
+    return encode_json(_redact(_clean(config)), sort_keys=True)
+
+
+# --------------------------------------------------------------------------- ROS 2 CDR
+
+@lru_cache(maxsize=1)
+def _typestore() -> Any:
+    from rosbags.typesys import Stores, get_typestore  # rosbags takes ~0.2 s to import
+
+    return get_typestore(Stores.ROS2_HUMBLE)
+
+
+def yaw_to_quaternion(theta: float) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a rotation by *theta* about +z."""
+    half = 0.5 * theta
+    return 0.0, 0.0, math.sin(half), math.cos(half)
+
+
+def stamp_to_ros(stamp: float) -> tuple[int, int]:
+    """Seconds (float) → ``builtin_interfaces/Time`` (sec: int32, nanosec: 0..999_999_999)."""
+    if not math.isfinite(stamp):
+        raise ProtocolError(f"stamp {stamp!r} is not finite")
+    sec = math.floor(stamp)
+    nanosec = round((stamp - sec) * 1e9)
+    if nanosec >= 1_000_000_000:
+        sec, nanosec = sec + 1, nanosec - 1_000_000_000
+    if not -(2**31) <= sec < 2**31:
+        raise ProtocolError(f"stamp {stamp!r} does not fit a ROS 2 Time (int32 seconds)")
+    return int(sec), int(nanosec)
+
+
+DEFAULT_POSE_VARIANCE = (1e-3, 1e-3, 1e6, 1e6, 1e6, 1e-2)   # x y z roll pitch yaw
+DEFAULT_TWIST_VARIANCE = (1e-3, 1e-3, 1e6, 1e6, 1e6, 1e-2)  # vx vy vz wx wy wz
+
+
+def _covariance(values: Sequence[float] | None, default: Sequence[float], *, path: str) -> Any:
+    import numpy as np
+
+    raw = default if values is None else values
+    try:
+        arr = np.asarray(raw, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"expected 6 variances or 36 covariance numbers, got {raw!r}", path=path) from err
+    if arr.size == 6:
+        if (arr < 0).any():
+            raise ConfigError("variances must not be negative", path=path)
+        arr = np.diag(arr).reshape(-1)
+    elif arr.size != 36:
+        raise ConfigError(f"expected 6 variances (the diagonal) or 36 numbers (row-major), got {arr.size}",
+                          path=path)
+    if not np.isfinite(arr).all():
+        raise ConfigError("covariance must be finite", path=path)
+    return np.ascontiguousarray(arr)
+
+
+class OdometryEncoder:
+    """Serializes ``nav_msgs/msg/Odometry`` to ROS 2 CDR (little-endian), reusing one message object.
+
+    Frame ids and covariances are fixed at construction (from configuration); :meth:`encode` only
+    writes the stamp, pose and twist into the prebuilt message and serializes it (a few µs).
+    Not thread-safe: use one encoder per publishing task/thread.
+
+    Covariances: 6 numbers (the diagonal of the 6×6, order x y z roll pitch yaw / vx vy vz wx wy wz) or
+    36 numbers (row-major). Non-finite pose/twist values are sent as they are (CDR carries IEEE NaN).
+    """
+
+    __slots__ = ("_msg", "_header", "_position", "_orientation", "_linear", "_angular", "_size", "_ser",
+                 "_store", "frame_id", "child_frame_id")
+
+    def __init__(self, frame_id: str = "odom", child_frame_id: str = "base_link", *,
+                 pose_covariance: Sequence[float] | None = None,
+                 twist_covariance: Sequence[float] | None = None,
+                 path: str = "odometry") -> None:
+        for name, value in (("frame_id", frame_id), ("child_frame_id", child_frame_id)):
+            if not isinstance(value, str) or "\x00" in value:
+                raise ConfigError(f"expected a frame name, got {value!r}", path=f"{path}.{name}")
+        self.frame_id = frame_id
+        self.child_frame_id = child_frame_id
+        store = _typestore()
+        t = store.types
+        self._header = t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=0, nanosec=0),
+                                                frame_id=frame_id)
+        point, quat, vec = t["geometry_msgs/msg/Point"], t["geometry_msgs/msg/Quaternion"], \
+            t["geometry_msgs/msg/Vector3"]
+        self._position = point(x=0.0, y=0.0, z=0.0)
+        self._orientation = quat(x=0.0, y=0.0, z=0.0, w=1.0)
+        self._linear = vec(x=0.0, y=0.0, z=0.0)
+        self._angular = vec(x=0.0, y=0.0, z=0.0)
+        pose = t["geometry_msgs/msg/PoseWithCovariance"](
+            pose=t["geometry_msgs/msg/Pose"](position=self._position, orientation=self._orientation),
+            covariance=_covariance(pose_covariance, DEFAULT_POSE_VARIANCE, path=f"{path}.pose_covariance"))
+        twist = t["geometry_msgs/msg/TwistWithCovariance"](
+            twist=t["geometry_msgs/msg/Twist"](linear=self._linear, angular=self._angular),
+            covariance=_covariance(twist_covariance, DEFAULT_TWIST_VARIANCE, path=f"{path}.twist_covariance"))
+        self._msg = t[ODOMETRY_TYPE](header=self._header, child_frame_id=child_frame_id, pose=pose,
+                                     twist=twist)
+        msgdef = store.get_msgdef(ODOMETRY_TYPE)
+        # Everything variable-length (the frame ids) is fixed now, so the size is too.
+        self._size = 4 + msgdef.getsize_cdr(0, self._msg, store)
+        self._ser = msgdef.serialize_cdr_le
+        self._store = store
+
+    @property
+    def message(self) -> Any:
+        """The rosbags message object (its values are those of the last :meth:`encode`)."""
+        return self._msg
+
+    @property
+    def size(self) -> int:
+        """Bytes per encoded message, header included."""
+        return self._size
+
+    def encode(self, stamp: float, x: float, y: float, theta: float,
+               vx: float, vy: float, wz: float) -> bytes:
+        sec, nanosec = stamp_to_ros(stamp)
+        stamp_msg = self._header.stamp
+        stamp_msg.sec = sec
+        stamp_msg.nanosec = nanosec
+        self._position.x = float(x)
+        self._position.y = float(y)
+        half = 0.5 * float(theta)
+        self._orientation.z = math.sin(half)
+        self._orientation.w = math.cos(half)
+        self._linear.x = float(vx)
+        self._linear.y = float(vy)
+        self._angular.z = float(wz)
+        buf = bytearray(self._size)
+        buf[1] = 1  # encapsulation: CDR little-endian, options 00 00
+        end = self._ser(memoryview(buf)[4:], 0, self._msg, self._store)
+        if end + 4 != self._size:  # pragma: no cover - would be a rosbags bug
+            raise ProtocolError(f"Odometry serialized to {end + 4} bytes, expected {self._size}")
+        return bytes(buf)
+
+
+@lru_cache(maxsize=8)
+def _cached_encoder(frame_id: str, child_frame_id: str, pose_cov: tuple[float, ...] | None,
+                    twist_cov: tuple[float, ...] | None) -> OdometryEncoder:
+    return OdometryEncoder(frame_id, child_frame_id, pose_covariance=pose_cov, twist_covariance=twist_cov)
+
+
+def encode_odometry_cdr(stamp: float, x: float, y: float, theta: float, vx: float, vy: float, wz: float, *,
+                        frame_id: str = "odom", child_frame_id: str = "base_link",
+                        pose_covariance: Sequence[float] | None = None,
+                        twist_covariance: Sequence[float] | None = None) -> bytes:
+    """One-shot Odometry CDR encode (uses a cached :class:`OdometryEncoder`; prefer your own in a loop)."""
+    enc = _cached_encoder(frame_id, child_frame_id,
+                          None if pose_covariance is None else tuple(map(float, pose_covariance)),
+                          None if twist_covariance is None else tuple(map(float, twist_covariance)))
+    return enc.encode(stamp, x, y, theta, vx, vy, wz)
+
+
+def encode_twist_cdr(vx: float, vy: float, wz: float, *, little_endian: bool = True) -> bytes:
+    """``geometry_msgs/msg/Twist`` as CDR (52 bytes), through rosbags (for tests and CLI tools)."""
+    t = _typestore().types
+    vec = t["geometry_msgs/msg/Vector3"]
+    msg = t[TWIST_TYPE](linear=vec(x=float(vx), y=float(vy), z=0.0), angular=vec(x=0.0, y=0.0, z=float(wz)))
+    return bytes(_typestore().serialize_cdr(msg, TWIST_TYPE, little_endian=little_endian))
+
+
+def decode_twist_cdr(payload: bytes | bytearray | memoryview) -> tuple[float, float, float]:
+    """``(linear.x, linear.y, angular.z)`` of a CDR Twist; raises :class:`PayloadError` ("cdr")."""
+    data = bytes(payload)
+    if len(data) != TWIST_CDR_SIZE:
+        raise PayloadError("cdr", f"a Twist is {TWIST_CDR_SIZE} bytes of CDR, got {len(data)}")
+    if data[0] != 0 or data[1] not in (0, 1):
+        raise PayloadError("cdr", f"unsupported CDR encapsulation {data[:2].hex()} (want 0000 or 0001)")
+    lx, ly, _lz, _ax, _ay, az = (_TWIST_LE if data[1] == 1 else _TWIST_BE).unpack_from(data, 4)
+    return lx, ly, az
+
+
+# --------------------------------------------------------------------------- cmd_vel in
+
+def _no_constants(name: str) -> Any:
+    raise PayloadError("not_finite", f"{name} is not a number JSON allows")
+
+
+def _unique_pairs(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise PayloadError("schema", f"key {key!r} appears twice")
+        out[key] = value
+    return out
+
+
+def _parse_json(data: bytes) -> Any:
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise PayloadError("not_json", f"not UTF-8: {err.reason} at byte {err.start}") from None
+    try:
+        return json.loads(text, parse_constant=_no_constants, object_pairs_hook=_unique_pairs)
+    except PayloadError:
+        raise
+    except RecursionError:
+        raise PayloadError("not_json", "nested too deeply") from None
+    except ValueError as err:  # JSONDecodeError, and int strings past Python's digit limit
+        raise PayloadError("not_json", str(err)) from None
+
+
+def _command_from_json(obj: Any) -> Command:
+    if not isinstance(obj, dict):
+        raise PayloadError("schema", f'expected an object like {{"vx":0.1,"wz":0.2}}, '
+                                     f"got {type(obj).__name__}")
+    unknown = sorted(set(obj) - set(_AXES))
+    if unknown:
+        raise PayloadError("schema", f"unknown key(s) {unknown} (allowed: vx, vy, wz)")
+    if not obj:
+        raise PayloadError("schema", "no axis given (need at least one of vx, vy, wz)")
+    values = []
+    for axis in _AXES:
+        value = obj.get(axis, 0.0)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise PayloadError("schema", f"{axis} must be a number, got {type(value).__name__}")
+        try:
+            value = float(value)
+        except OverflowError:
+            raise PayloadError("not_finite", f"{axis} is too large") from None
+        if not math.isfinite(value):
+            raise PayloadError("not_finite", f"{axis} is not finite")
+        values.append(value)
+    return Command(*values)
+
+
+def _command_from_cdr(data: bytes) -> Command:
+    vx, vy, wz = decode_twist_cdr(data)
+    if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(wz)):
+        raise PayloadError("not_finite", f"Twist has a non-finite value ({vx}, {vy}, {wz})")
+    return Command(vx, vy, wz)
+
+
+def decode_cmd_vel(payload: bytes | bytearray | memoryview, encoding: str | None = None, *,
+                   max_bytes: int = CMD_VEL_MAX_BYTES) -> Command:
+    """A velocity command from JSON ``{"vx","vy","wz"}`` or a CDR ``geometry_msgs/msg/Twist``.
+
+    *encoding* is ``str(sample.encoding)``: JSON/text encodings parse JSON, ``application/cdr`` parses
+    CDR, zenoh's default (``zenoh/bytes``) or ``None`` sniffs: 52 bytes starting ``00 01 00 00`` or
+    ``00 00 00 00`` is CDR, anything else is tried as JSON. Missing axes are 0.0; unknown keys,
+    duplicate keys, booleans, strings and ``{}`` are ``schema`` errors; NaN/±inf are ``not_finite``.
+    """
+    data = bytes(payload)
+    if len(data) > max_bytes:
+        raise PayloadError("too_large", f"{len(data)} bytes (limit {max_bytes})")
+    kind = encoding_kind(encoding)
+    if kind == "other":
+        raise PayloadError("encoding", f"unsupported encoding {encoding!r} (use application/json or "
+                                       "application/cdr)")
+    if kind == "cdr" or (kind == "unset" and _looks_like_twist_cdr(data)):
+        return _command_from_cdr(data)
+    return _command_from_json(_parse_json(data))
+
+
+# --------------------------------------------------------------------------- e-stop in
+
+def decode_estop(payload: bytes | bytearray | memoryview | None, encoding: str | None = None) -> EstopAction:
+    """Latching, fail-safe e-stop: every sample engages except a JSON object exactly ``{"clear": true}``.
+
+    Empty payloads, garbage, ``{}``, ``{"estop": true}``, ``{"clear": 1}``, ``{"clear": true, "x": 0}``,
+    duplicate keys and non-JSON encodings (e.g. CDR) all engage. Never raises.
+    The caller should treat a DELETE sample as ENGAGE as well.
+    """
+    try:
+        if payload is None or encoding_kind(encoding) not in ("json", "unset"):
+            return EstopAction.ENGAGE
+        data = bytes(payload)
+        if len(data) > CMD_VEL_MAX_BYTES:
+            return EstopAction.ENGAGE
+        obj = _parse_json(data)
+    except Exception:  # noqa: BLE001 - fail safe: whatever went wrong, stop
+        return EstopAction.ENGAGE
+    if isinstance(obj, dict) and len(obj) == 1 and obj.get("clear") is True:
+        return EstopAction.CLEAR
+    return EstopAction.ENGAGE
