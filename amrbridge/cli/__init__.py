@@ -1,0 +1,50 @@
+"""The ``amrbridge`` command line. Each subcommand lives in its own module, imported only when chosen."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from amrbridge.errors import AmrBridgeError
+
+#: subcommand → (module under amrbridge.cli, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "kinematics": ("kinematics_cmd", "drive analysis, forward/inverse kinematics, integration (JSON)"),
+}
+
+
+class UsageError(Exception):
+    """Bad command-line arguments: exit code 2 with one line on stderr."""
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one clear line instead of argparse's usage dump
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def build_parser() -> Parser:
+    parser = Parser(prog="amrbridge", description="CAN-bus drive bridge for mobile robots.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module)
+        importlib.import_module(f"amrbridge.cli.{module}").add_arguments(p)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        args = build_parser().parse_args(argv)
+        module = importlib.import_module(f"amrbridge.cli.{args._module}")
+        return int(module.main(args) or 0)
+    except UsageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except AmrBridgeError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130

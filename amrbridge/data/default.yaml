@@ -1,0 +1,20 @@
+# The embedded default robot (`amrbridge run` with no --config, `make run`):
+# a differential drive on python-can's in-process virtual bus, the built-in drive firmware simulator in the
+# same process, and a Zenoh peer listening on loopback only.
+robot: {name: r1}
+drive:
+  type: differential
+  wheel_radius: 0.1         # m
+  wheel_separation: 0.5     # m, between the wheel contact points
+  odometry: {integration: exact}
+can: {interface: virtual, channel: amr0}
+protocol:
+  profile: amr_drive
+  wheels:
+    left:  {node_id: 1, gear_ratio: 1.0, ticks_per_rev: 4096}
+    right: {node_id: 2, gear_ratio: 1.0, ticks_per_rev: 4096}
+zenoh:
+  mode: peer
+  listen: [tcp/127.0.0.1:7447]
+  connect: []
+control: {control_rate: 50, cmd_vel_timeout: 0.5}

@@ -1,0 +1,10 @@
+# The differential robot on a real SocketCAN interface (vcan0 in the integration tests, can0 on a robot).
+robot: {name: r1}
+drive: {type: differential, wheel_radius: 0.1, wheel_separation: 0.5}
+can: {interface: socketcan, channel: vcan0, fd: false, bitrate: 1000000}
+protocol:
+  profile: amr_drive
+  wheels:
+    left:  {node_id: 1, ticks_per_rev: 4096}
+    right: {node_id: 2, ticks_per_rev: 4096}
+zenoh: {mode: peer, listen: [tcp/127.0.0.1:7447]}

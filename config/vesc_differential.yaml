@@ -1,0 +1,9 @@
+# A differential robot on two VESC motor controllers (29-bit ids, ERPM = rpm × pole pairs).
+robot: {name: vesc1}
+drive: {type: differential, wheel_radius: 0.08, wheel_separation: 0.42}
+can: {interface: virtual, channel: amr0}
+protocol:
+  profile: vesc
+  wheels:
+    left:  {node_id: 23, gear_ratio: 5.0, pole_pairs: 7}
+    right: {node_id: 24, gear_ratio: 5.0, pole_pairs: 7, invert: true}
