@@ -15,7 +15,6 @@ from collections.abc import Callable, Mapping
 from enum import Enum
 from typing import Any
 
-from amrbridge.errors import ConfigError
 from amrbridge.yamldoc import YamlDoc
 
 _NAME = re.compile(r"^[A-Za-z0-9_\-]+$")

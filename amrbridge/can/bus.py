@@ -14,6 +14,7 @@ this reader batches instead (see benchmarks/ for the comparison).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import threading
 from collections.abc import Callable, Sequence
@@ -142,19 +143,15 @@ class FrameReader:
                 call(self._on_frames, batch)
         except (can.CanError, OSError, ValueError) as exc:
             if not self._stop.is_set():
-                try:
+                with contextlib.suppress(RuntimeError):  # loop already closed
                     call(self._on_error, exc)
-                except RuntimeError:  # loop already closed
-                    pass
         except RuntimeError:  # loop closed under us during shutdown
             pass
 
     def _remove_fd(self) -> None:
         if self._fd is not None and self._loop is not None:
-            try:
+            with contextlib.suppress(ValueError, OSError):
                 self._loop.remove_reader(self._fd)
-            except (ValueError, OSError):
-                pass
             self._fd = None
 
     def stop(self, timeout: float = 1.0) -> None:
