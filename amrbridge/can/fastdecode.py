@@ -1,0 +1,276 @@
+"""Precompiled per-message decoders and the CRC-8 of the amr_drive profile: the bridge's hot path.
+
+cantools stays the source of truth: a decoder is generated from a cantools ``Message`` once, at start-up,
+and returns exactly what ``message.decode(data, decode_choices=False)`` returns (physical values,
+``raw * scale + offset`` with the very same conversion objects), as a tuple in ``Decoder.names`` order.
+
+The fast path covers the layouts the profiles use: byte-aligned 8/16/32/64-bit integers and 32/64-bit
+floats (little and/or big endian) and bit fields inside a single byte (flags, enums, counters). It is one
+``struct.Struct.unpack`` per byte order plus generated arithmetic (~0.3 µs for ENC_FB_n, against ~3 µs for
+``cantools.Message.decode`` with its C bitstruct). Anything else (multiplexed messages, fields straddling
+bytes, 24-bit integers) falls back to ``cantools.Message.decode``, with the same result and range checks.
+"""
+
+from __future__ import annotations
+
+import struct
+import sys
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
+from cantools.database.can.message import Message
+from cantools.database.conversion import BaseConversion, IdentityConversion
+
+FLOAT_MAX = sys.float_info.max
+
+__all__ = [
+    "Decoder",
+    "RangeViolation",
+    "compile_decoder",
+    "crc8_sae_j1850",
+    "make_crc8_sae_j1850",
+]
+
+
+class RangeViolation(ValueError):
+    """A checked signal decoded to a value outside its DBC ``[minimum|maximum]`` (or to NaN/inf)."""
+
+    def __init__(self, name: str, value: float, lo: float | None, hi: float | None) -> None:
+        self.name, self.value, self.lo, self.hi = name, value, lo, hi
+        super().__init__(f"signal '{name}' = {value!r} outside [{lo}, {hi}]")
+
+
+@dataclass(frozen=True, slots=True)
+class Decoder:
+    """``unpack(data) -> tuple`` of physical signal values in ``names`` order (``data`` must be exactly
+    ``length`` bytes). ``fast`` is False for the cantools fallback; ``source`` is the generated code."""
+
+    message: str
+    names: tuple[str, ...]
+    length: int
+    unpack: Callable[[bytes], tuple]
+    fast: bool
+    source: str | None
+
+
+# --------------------------------------------------------------------------------------------------------
+# layout analysis
+# --------------------------------------------------------------------------------------------------------
+
+_INT_CODES = {8: "b", 16: "h", 32: "i", 64: "q"}
+_FLOAT_CODES = {32: "f", 64: "d"}
+
+
+@dataclass(frozen=True, slots=True)
+class _Field:
+    """A byte-aligned field unpacked by struct directly."""
+
+    byte: int
+    size: int
+    code: str
+    order: str | None  # "<", ">" or None for single bytes
+
+
+@dataclass(frozen=True, slots=True)
+class _Bits:
+    """A bit field inside the single byte ``byte``: ``(b >> shift) & mask``, sign-extended if signed."""
+
+    byte: int
+    shift: int
+    length: int
+    signed: bool
+
+
+def _layout(signal) -> _Field | _Bits | None:
+    start, length = signal.start, signal.length
+    big = signal.byte_order == "big_endian"
+    if signal.is_float:
+        code = _FLOAT_CODES.get(length)
+        if code is None:
+            return None
+    else:
+        code = _INT_CODES.get(length)
+        if code is not None and not signal.is_signed:
+            code = code.upper()
+    if code is not None and start % 8 == (7 if big else 0):
+        return _Field(start // 8, length // 8, code, (">" if big else "<") if length > 8 else None)
+    if signal.is_float:
+        return None
+    lsb = start % 8 - length + 1 if big else start % 8
+    if lsb < 0 or lsb + length > 8:
+        return None  # straddles a byte boundary
+    return _Bits(start // 8, lsb, length, signal.is_signed)
+
+
+def _scaling(signal) -> BaseConversion:
+    """The conversion cantools applies with ``decode_choices=False`` (value tables ignored)."""
+    return BaseConversion.factory(scale=signal.scale, offset=signal.offset, choices=None,
+                                  is_float=signal.is_float)
+
+
+def _needs_check(signal) -> tuple[float, float] | None:
+    """Bounds (with cantools' tolerance of scale * 1e-6) if a decoded value can fall outside the DBC
+    range; None when every raw value is inside it (so checking would only cost time)."""
+    lo, hi = signal.minimum, signal.maximum
+    if signal.is_float:
+        return (-FLOAT_MAX if lo is None else lo, FLOAT_MAX if hi is None else hi)
+    if lo is None and hi is None:
+        return None
+    raw_lo = -(1 << (signal.length - 1)) if signal.is_signed else 0
+    raw_hi = (1 << (signal.length - 1)) - 1 if signal.is_signed else (1 << signal.length) - 1
+    a, b = sorted((raw_lo * signal.scale + signal.offset, raw_hi * signal.scale + signal.offset))
+    tol = abs(signal.scale) * 1e-6
+    lo_t = -FLOAT_MAX if lo is None else lo - tol
+    hi_t = FLOAT_MAX if hi is None else hi + tol
+    if lo_t <= a and b <= hi_t:
+        return None
+    return lo_t, hi_t
+
+
+# --------------------------------------------------------------------------------------------------------
+# code generation
+# --------------------------------------------------------------------------------------------------------
+
+
+def _generate(message: Message, checked: frozenset[str]) -> tuple[list[str], str] | None:
+    """(struct formats, function source) or None when the fast path does not cover the layout."""
+    if message.is_multiplexed() or message.is_container:
+        return None
+    layouts = []
+    for signal in message.signals:
+        lay = _layout(signal)
+        if lay is None:
+            return None
+        layouts.append(lay)
+    # one struct per byte order in use; single bytes and bit-field bytes go with the first (primary) one
+    orders = [lay.order for lay in layouts if isinstance(lay, _Field) and lay.order]
+    primary = orders[0] if orders else "<"
+    items: dict[str, dict[int, str]] = {primary: {}}  # prefix -> {first byte: struct code}
+    sizes: dict[int, int] = {}
+    for lay in layouts:
+        if isinstance(lay, _Field):
+            items.setdefault(lay.order or primary, {})[lay.byte] = lay.code
+            sizes[lay.byte] = lay.size
+        else:
+            items[primary][lay.byte] = "B"
+            sizes[lay.byte] = 1
+    var_of: dict[int, str] = {}
+    formats, unpack_lines, n = [], [], 0
+    for k, (prefix, codes) in enumerate(items.items()):
+        fmt, names, byte = [prefix], [], 0
+        while byte < message.length:
+            if byte in codes:
+                fmt.append(codes[byte])
+                var_of[byte] = f"r{n}"
+                names.append(f"r{n}")
+                n += 1
+                byte += sizes[byte]
+            else:
+                fmt.append("x")
+                byte += 1
+        formats.append("".join(fmt))
+        if names:
+            unpack_lines.append(f"    {', '.join(names)}{',' if len(names) == 1 else ''} = _unpack{k}(data)")
+
+    body = list(unpack_lines)
+    outs = []
+    for i, (signal, lay) in enumerate(zip(message.signals, layouts, strict=True)):
+        raw = var_of[lay.byte]
+        if isinstance(lay, _Bits):
+            mask = (1 << lay.length) - 1
+            raw = f"({raw} >> {lay.shift}) & {mask}" if lay.shift else f"{raw} & {mask}"
+            if lay.signed:
+                sign = 1 << (lay.length - 1)
+                raw = f"(({raw}) ^ {sign}) - {sign}"
+        conv = _scaling(signal)
+        expr = raw if isinstance(conv, IdentityConversion) else f"({raw}) * {conv.scale!r} + {conv.offset!r}"
+        body.append(f"    v{i} = {expr}")
+        if signal.name in checked and (bounds := _needs_check(signal)) is not None:
+            lo, hi = bounds
+            body.append(f"    if not ({lo!r} <= v{i} <= {hi!r}):")
+            body.append(f"        raise _violation({i}, v{i})")
+        outs.append(f"v{i}")
+    ret = f"({', '.join(outs)}{',' if len(outs) == 1 else ''})"
+    source = "def _decode(data):\n" + "\n".join(body + [f"    return {ret}"]) + "\n"
+    return formats, source
+
+
+def compile_decoder(message: Message, *, checked: Iterable[str] = ()) -> Decoder:
+    """Build the decoder of ``message``. Signals named in ``checked`` raise :class:`RangeViolation` when
+    they decode outside their DBC range, or (floats) to NaN/inf."""
+    checked = frozenset(checked)
+    names = tuple(s.name for s in message.signals)
+    signals = message.signals
+
+    def violation(index: int, value: float) -> RangeViolation:
+        s = signals[index]
+        return RangeViolation(s.name, value, s.minimum, s.maximum)
+
+    generated = _generate(message, checked)
+    if generated is not None:
+        formats, source = generated
+        namespace: dict = {f"_unpack{k}": struct.Struct(fmt).unpack for k, fmt in enumerate(formats)}
+        namespace["_violation"] = violation
+        exec(compile(source, f"<fastdecode {message.name}>", "exec"), namespace)  # noqa: S102
+        return Decoder(message.name, names, message.length, namespace["_decode"], True, source)
+    return Decoder(message.name, names, message.length, _fallback(message, checked), False, None)
+
+
+def _fallback(message: Message, checked: frozenset[str]) -> Callable[[bytes], tuple]:
+    names = tuple(s.name for s in message.signals)
+    checks = [(s.name, b) for s in message.signals if s.name in checked and (b := _needs_check(s))]
+    by_name = {s.name: s for s in message.signals}
+    decode = message.decode
+
+    def unpack(data: bytes) -> tuple:
+        values = decode(bytes(data), decode_choices=False, allow_excess=False)
+        for name, (lo, hi) in checks:
+            v = values.get(name)
+            if v is not None and not lo <= v <= hi:
+                s = by_name[name]
+                raise RangeViolation(name, v, s.minimum, s.maximum)
+        return tuple(values.get(n) for n in names)
+
+    return unpack
+
+
+# --------------------------------------------------------------------------------------------------------
+# CRC-8/SAE-J1850: poly 0x1D, init 0xFF, no reflection, xorout 0xFF (check "123456789" -> 0x4B)
+# --------------------------------------------------------------------------------------------------------
+
+
+def _table(poly: int) -> tuple[int, ...]:
+    out = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ poly) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        out.append(crc)
+    return tuple(out)
+
+
+_J1850 = _table(0x1D)
+
+
+def crc8_sae_j1850(data: bytes) -> int:
+    """CRC-8/SAE-J1850 of ``data`` (reference implementation, not for the hot path)."""
+    crc = 0xFF
+    for b in data:
+        crc = _J1850[crc ^ b]
+    return crc ^ 0xFF
+
+
+def make_crc8_sae_j1850(prefix: bytes, count: int) -> Callable[[bytes], int]:
+    """``f(data) == crc8_sae_j1850(prefix + data[:count])``, unrolled, with the prefix pre-folded.
+
+    The amr_drive profile puts the frame id (the "data id") in ``prefix``, so a frame replayed on another
+    id fails its CRC, and checks ``data[:dlc-1]`` against the last byte."""
+    state = 0xFF
+    for b in prefix:
+        state = _J1850[state ^ b]
+    expr = str(state)
+    for i in range(count):
+        expr = f"_t[{expr} ^ d[{i}]]"
+    namespace = {"_t": _J1850}
+    exec(compile(f"def _crc(d):\n    return {expr} ^ 255\n", "<crc8>", "exec"), namespace)  # noqa: S102
+    return namespace["_crc"]
