@@ -45,9 +45,10 @@ def test_inverse_then_forward_roundtrip_on_a_swerve(capsys):
     assert code == 0
     inv = json.loads(out)
     assert all(abs(h) <= math.pi / 2 + 1e-12 for h in inv["steering"])  # fresh inverse: headings in ±π/2
+    # a list starting with "-" needs the --opt=value form (argparse would take it for an option)
     code, out, _ = run(capsys, "kinematics", "--config", cfg, "forward",
-                       "--wheel-speeds", ",".join(map(str, inv["wheel_speeds"])),
-                       "--steering", ",".join(map(str, inv["steering"])))
+                       "--wheel-speeds=" + ",".join(map(str, inv["wheel_speeds"])),
+                       "--steering=" + ",".join(map(str, inv["steering"])))
     fk = json.loads(out)
     assert (fk["vx"], fk["vy"], fk["wz"]) == pytest.approx((0.2, -0.3, 0.5), abs=1e-9)
 

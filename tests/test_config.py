@@ -115,7 +115,7 @@ drive:
 
 def test_broken_yaml_names_the_line():
     with pytest.raises(ConfigError, match=r"b\.yaml:3: invalid YAML"):
-        load_config_text("drive:\n  type: differential\n  wheel_radius: [0.1\n", source="b.yaml")
+        load_config_text("drive:\n  type: differential\n  wheel_radius: 0.1: 2\n", source="b.yaml")
 
 
 def test_yaml_python_tags_are_refused():

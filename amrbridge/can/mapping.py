@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Any
 
 from amrbridge.can.protocol import ProtocolSpec, WheelLink
-
 from amrbridge.errors import ConfigError
 from amrbridge.kinematics.model import DriveModel
 from amrbridge.kinematics.wheels import WheelType
@@ -26,7 +25,7 @@ PROFILES = ("amr_drive", "odrive", "vesc", "custom")
 _KEYS = {"profile", "dbc", "wheels"}
 _LINK_KEYS = {"node_id": int, "gear_ratio": float, "invert": bool, "steering": bool, "ticks_per_rev": int,
               "pole_pairs": int, "messages": dict}
-#: Encoder resolution assumed when the mapping gives none (ticks per wheel-shaft revolution).
+#: Encoder resolution assumed when the mapping gives none (ticks per motor revolution; × gear ratio per wheel rev).
 DEFAULT_TICKS_PER_REV = 4096
 
 
