@@ -1,0 +1,165 @@
+"""From decoded wheel feedback to the robot's pose: per-wheel tracking, forward kinematics, integration.
+
+Pure (no I/O, no clocks: time is the frames' timestamps). The bridge and ``amrbridge replay`` share it.
+
+Each encoder frame adds the wheel's rotation since its previous frame (tick counters unwrapped across
+wrap-around) to that wheel's pending travel. When every measured wheel has reported since the last step
+(a *complete set*), one odometry step runs: wheel speeds ψ̇_i = Δφ_i / Δt with Δt between the newest
+frames of two consecutive sets, forward kinematics with the latest steering headings, then the pose is
+integrated over Δt. Wheels whose frames carry no position use their velocity signal instead.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from amrbridge.kinematics.model import DriveModel
+from amrbridge.kinematics.wheels import WheelType
+from amrbridge.odometry import Integration, Pose2D, Twist2D, integrate
+
+#: A step shorter than this (s) is merged into the next one: two sets with the same stamp give no speed.
+MIN_STEP = 1e-5
+
+
+@dataclass(slots=True)
+class WheelState:
+    """What the bridge knows of one wheel (angles in rad, speeds in rad/s, stamps in s)."""
+
+    name: str
+    position: float = 0.0  # unwrapped wheel angle since start
+    velocity: float = 0.0  # from the velocity signal (or the position difference)
+    steering: float = 0.0  # heading of a steerable wheel
+    last_raw: int | None = None
+    last_position: float | None = None
+    last_stamp: float | None = None  # last encoder frame
+    steering_stamp: float | None = None
+    status: int = 0
+    pending: float = 0.0  # travel since the last odometry step
+    fresh: bool = False  # reported since the last odometry step
+    frames: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class OdometryStep:
+    stamp: float
+    seq: int
+    pose: Pose2D
+    twist: Twist2D
+    dt: float
+    residual: float
+    wheel_residuals: np.ndarray
+    wheel_speeds: np.ndarray
+
+
+class Estimator:
+    """Wheel feedback → odometry steps. Feed it ``on_encoder`` / ``on_steering``; a returned
+    :class:`OdometryStep` means a new pose is ready to publish."""
+
+    def __init__(self, model: DriveModel, integration: Integration = Integration.EXACT,
+                 pose: Pose2D | None = None) -> None:
+        self.model = model
+        self.integration = integration
+        self.wheels = [WheelState(w.name) for w in model.wheels]
+        self._measured = [i for i, w in enumerate(model.wheels)
+                          if w.measured and w.type not in (WheelType.CASTOR, WheelType.SPHERICAL)]
+        self._steer = [i for i, w in enumerate(model.wheels) if w.type is WheelType.STEERABLE]
+        self._steering = model.default_steering()
+        self._missing = len(self._measured)
+        self._is_measured = [False] * model.n_wheels
+        for i in self._measured:
+            self._is_measured[i] = True
+        self.pose = pose or Pose2D(0.0, 0.0, 0.0)
+        self.twist = Twist2D(0.0, 0.0, 0.0)
+        self.seq = 0
+        self.weights: np.ndarray | None = None  # per-wheel weights (a flagged wheel can be down-weighted)
+        self._last_step_stamp: float | None = None
+        self._set_stamp = -math.inf
+        self.last: OdometryStep | None = None
+
+    # ------------------------------------------------------------------ input
+    def on_encoder(self, wheel: int, stamp: float, *, raw_count: int | None = None, counter_spec=None,
+                   position: float | None = None, velocity: float | None = None,
+                   status: int = 0) -> OdometryStep | None:
+        """One encoder frame of wheel index ``wheel``. Returns a step when this completes a set."""
+        w = self.wheels[wheel]
+        w.status = status
+        w.frames += 1
+        delta = None
+        if raw_count is not None and counter_spec is not None:
+            if w.last_raw is not None:
+                delta = counter_spec.delta_rad(w.last_raw, raw_count)
+            w.last_raw = raw_count
+        elif position is not None:
+            if w.last_position is not None:
+                delta = position - w.last_position
+            w.last_position = position
+        if velocity is not None:
+            w.velocity = velocity
+        if delta is None and w.last_stamp is not None and (raw_count is None and position is None):
+            delta = w.velocity * (stamp - w.last_stamp)  # velocity-only feedback
+        first = w.last_stamp is None
+        w.last_stamp = stamp
+        if delta is not None:
+            w.position += delta
+            w.pending += delta
+        if first:
+            return None
+        if self._is_measured[wheel] and not w.fresh:
+            w.fresh = True
+            self._missing -= 1
+        if stamp > self._set_stamp:
+            self._set_stamp = stamp
+        if self._missing <= 0:
+            return self._step()
+        return None
+
+    def on_steering(self, wheel: int, stamp: float, heading: float) -> None:
+        """Measured heading of a steerable wheel [rad]."""
+        w = self.wheels[wheel]
+        w.steering = heading
+        w.steering_stamp = stamp
+        if wheel in self._steer:
+            self._steering[self._steer.index(wheel)] = heading
+
+    def rebaseline(self) -> None:
+        """After a reconnect: forget counters and pending travel so odometry resumes without a jump."""
+        for w in self.wheels:
+            w.last_raw = None
+            w.last_position = None
+            w.last_stamp = None
+            w.pending = 0.0
+            w.fresh = False
+        self._missing = len(self._measured)
+        self._last_step_stamp = None
+        self._set_stamp = -math.inf
+
+    # ------------------------------------------------------------------ step
+    def _step(self) -> OdometryStep | None:
+        stamp = self._set_stamp
+        for i in self._measured:
+            self.wheels[i].fresh = False
+        self._missing = len(self._measured)
+        if self._last_step_stamp is None:  # the first complete set only starts the clock
+            self._last_step_stamp = stamp
+            for w in self.wheels:
+                w.pending = 0.0
+            return None
+        dt = stamp - self._last_step_stamp
+        if dt < MIN_STEP:
+            return None  # keep pending travel for the next set
+        speeds = np.fromiter((w.pending / dt for w in self.wheels), float, self.model.n_wheels)
+        for w in self.wheels:
+            w.pending = 0.0
+        steering = self._steering if self._steer else None
+        fk = self.model.forward(speeds, steering, weights=self.weights)
+        twist = Twist2D(float(fk.twist[0]), float(fk.twist[1]), float(fk.twist[2]))
+        self.pose = integrate(self.pose, twist, dt, self.integration)
+        self.twist = twist
+        self._last_step_stamp = stamp
+        self.seq += 1
+        self.last = OdometryStep(stamp=stamp, seq=self.seq, pose=self.pose, twist=twist, dt=dt,
+                                 residual=fk.residual, wheel_residuals=fk.wheel_residuals, wheel_speeds=speeds)
+        return self.last
