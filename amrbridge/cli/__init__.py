@@ -11,6 +11,7 @@ from amrbridge.errors import AmrBridgeError
 
 #: subcommand → (module under amrbridge.cli, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("run_cmd", "run the bridge service (embedded default with the simulator without --config)"),
     "kinematics": ("kinematics_cmd", "drive analysis, forward/inverse kinematics, integration (JSON)"),
 }
 

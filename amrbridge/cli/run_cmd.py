@@ -1,0 +1,49 @@
+"""``amrbridge run``: the bridge service (the systemd unit's ExecStart, and ``make run``)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import signal
+import sys
+
+from amrbridge.cli.common import add_config_argument
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_config_argument(p)
+    p.add_argument("--sim", action="store_true",
+                   help="run the drive firmware simulator in-process (always on without --config)")
+    p.add_argument("--quiet", "-q", action="store_true", help="no status line every second")
+    p.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
+
+
+async def serve(args: argparse.Namespace) -> int:
+    from amrbridge.config import load_config
+    from amrbridge.service import Bridge
+
+    cfg = load_config(args.config)
+    simulate = args.sim or args.config is None
+
+    def line(text: str) -> None:
+        print(text, flush=True)
+
+    bridge = Bridge(cfg, simulate=simulate, status_line=None if args.quiet else line)
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, bridge.stop)
+    async with bridge:
+        if not args.quiet:
+            print(f"amrbridge: {cfg.drive.type.value} robot '{cfg.robot.name}' on {cfg.can.interface}:"
+                  f"{cfg.can.channel}{' with the built-in firmware simulator' if simulate else ''}; "
+                  f"zenoh {cfg.zenoh.mode} {', '.join(cfg.zenoh.listen) or '-'}, keys {cfg.key_prefix}/*; "
+                  f"Ctrl-C to stop", flush=True)
+        await bridge.run()
+    return 0
+
+
+def main(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    return asyncio.run(serve(args))

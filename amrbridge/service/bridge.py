@@ -1,0 +1,491 @@
+"""The bridge service: one asyncio context manager owns the whole lifecycle.
+
+::
+
+    async with Bridge(load_config(path)) as bridge:
+        await bridge.run()          # until bridge.stop() (SIGTERM/SIGINT in the CLI)
+
+Enter: compile the protocol, open the bus with kernel filters for exactly the consumed ids, start the
+frame reader, open the Zenoh session, declare the key space, start the supervisor (control loop, host
+heartbeat, status publisher, systemd watchdog, bus reconnect), then READY=1.
+Exit, in a fixed order: stop the tasks → zero setpoints (sent and on the bus) → STOPPING=1 → undeclare
+Zenoh (liveliness first) → close the session → stop the reader → close the bus. Exit is idempotent.
+
+Threads: only the CAN reader thread (virtual bus) and Zenoh's callback threads exist besides the loop, and
+both only hand data over (see handoff.py). Everything else runs on the loop; nothing here blocks it except
+the Zenoh put, which is a non-blocking enqueue.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import random
+import time
+from collections.abc import Callable
+from typing import Any
+
+import can
+import numpy as np
+
+from amrbridge import messages
+from amrbridge.can.bus import FrameReader, open_bus_from_section, send
+from amrbridge.can.protocol import FeedbackKind, FrameError, Protocol, compile_protocol
+from amrbridge.config import Config
+from amrbridge.errors import LinkError
+from amrbridge.estimator import Estimator, OdometryStep
+from amrbridge.kinematics.wheels import WheelType
+from amrbridge.service.handoff import LatestSlot, to_loop
+from amrbridge.service.status import Counters, State
+from amrbridge.systemd import Notifier
+
+log = logging.getLogger(__name__)
+
+
+class Bridge:
+    """CAN drive firmware ↔ Zenoh. ``simulate=True`` runs the drive firmware simulator in-process on the
+    same bus channel (the embedded default)."""
+
+    def __init__(self, config: Config, *, simulate: bool = False, notifier: Notifier | None = None,
+                 status_line: Callable[[str], None] | None = None) -> None:
+        self.config = config
+        self.simulate = simulate
+        self.notifier = notifier or Notifier()
+        self.status_line = status_line
+        self.model = config.drive.model
+        self.protocol: Protocol | None = None
+        self.estimator = Estimator(self.model, config.drive.odometry.integration)
+        self.counters = Counters()
+        self.state = State.STOPPED
+        self.last_error: str | None = None
+        self.fault_reasons: dict[str, str] = {}
+        self.firmware: Any = None
+        self._entered = False
+        self._closed = True
+        self._bus: can.BusABC | None = None
+        self._reader: FrameReader | None = None
+        self._session: Any = None
+        self._zio: Any = None
+        self._tasks: list[asyncio.Task] = []
+        self._stop = asyncio.Event()
+        n = self.model.n_wheels
+        self._steer_idx = [i for i, w in enumerate(self.model.wheels) if w.type is WheelType.STEERABLE]
+        self._measured = [i for i, w in enumerate(self.model.wheels)
+                          if w.measured and w.type not in (WheelType.CASTOR, WheelType.SPHERICAL)]
+        self._last_rx = np.full(n, -math.inf)  # monotonic receive time of each wheel's encoder frame
+        self._last_hb = np.full(n, -math.inf)
+        self._hb_expected = [False] * n
+        self._headings = self.model.default_steering()  # commanded headings (flip rule reference)
+        self._setpoint_counter = [0] * n
+        self._hb_counter = 0
+        self._cmd: messages.Command | None = None
+        self._cmd_time = -math.inf
+        self._estop = False
+        self._control_beat = time.monotonic()
+        self._pose_pub_step: OdometryStep | None = None
+        self._odom_encoder = messages.OdometryEncoder(config.control.frame_id, config.control.child_frame_id)
+        self._checker: Any = None
+        self._bus_ok = False
+
+    # ------------------------------------------------------------------ lifecycle
+    async def __aenter__(self) -> Bridge:
+        if self._entered:
+            raise RuntimeError("Bridge is already running (an instance can be entered once)")
+        self._entered, self._closed = True, False
+        self.state = State.STARTING
+        try:
+            await self._start()
+        except BaseException:
+            await self._shutdown()
+            raise
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self._shutdown()
+
+    async def _start(self) -> None:
+        from amrbridge.service.zenoh_io import ZenohEndpoints
+        from amrbridge.transport.zenoh_config import init_logging, open_session
+
+        loop = asyncio.get_running_loop()
+        cfg = self.config
+        self.protocol = compile_protocol(cfg.protocol)
+        self._checker = self.protocol.new_counter_checker()
+        for rx in self.protocol.rx_messages:
+            if rx.kind is FeedbackKind.HEARTBEAT:
+                self._hb_expected[rx.wheel] = True
+        if self.simulate:
+            from amrbridge.sim.firmware import Firmware
+
+            self.firmware = Firmware(cfg)
+            await self.firmware.__aenter__()
+        self._open_bus()
+        init_logging()
+        self._session = await asyncio.to_thread(open_session, cfg.zenoh)
+        self._zio = ZenohEndpoints(self._session, cfg.key_prefix)
+        self._cmd_slot = LatestSlot(loop, self._on_cmd_sample)
+        self._zio.declare(on_cmd_vel=lambda p, e, d: self._cmd_slot.put((p, e, d, time.monotonic())),
+                          on_estop=to_loop(loop, self._on_estop_sample),
+                          status_reply=lambda: messages.encode_json(self.status_dict()),
+                          config_reply=lambda: messages.encode_effective_config(cfg.as_dict()))
+        self._tasks = [loop.create_task(c, name=n) for n, c in (
+            ("control", self._control_loop()), ("heartbeat", self._heartbeat_loop()),
+            ("status", self._status_loop()), ("watchdog", self._watchdog_loop()),
+            ("publish", self._publish_loop()))]
+        self.notifier.ready()
+        self.notifier.status(f"running: bus {cfg.can.interface}:{cfg.can.channel}, zenoh {cfg.key_prefix}")
+
+    def _open_bus(self) -> None:
+        assert self.protocol is not None
+        self._bus = open_bus_from_section(self.config.can, self.protocol.can_filters())
+        self._reader = FrameReader(self._bus, self._on_frames, self._on_bus_error)
+        self._reader.start()
+        self._bus_ok = True
+
+    async def run(self) -> None:
+        """Serve until :meth:`stop`. Re-raises if a supervised task died."""
+        stop = asyncio.ensure_future(self._stop.wait())
+        try:
+            done, _ = await asyncio.wait([stop, *self._tasks], return_when=asyncio.FIRST_COMPLETED)
+            for t in done:
+                if t is not stop and not t.cancelled() and t.exception() is not None:
+                    raise t.exception()  # type: ignore[misc]
+        finally:
+            stop.cancel()
+
+    def stop(self) -> None:
+        """Ask :meth:`run` to return (safe from signal handlers on the loop)."""
+        self._stop.set()
+
+    async def _shutdown(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await t
+        self._tasks = []
+        if self._bus is not None and self._bus_ok and self.protocol is not None:
+            # zero setpoints twice, one control period apart: the drives see them even if one frame is lost
+            self._send_zero()
+            await asyncio.sleep(min(0.05, 1.0 / self.config.control.control_rate))
+            self._send_zero()
+        self.state = State.STOPPED
+        self.notifier.stopping()
+        if self._zio is not None:
+            self._zio.close()
+            self._zio = None
+        if self._session is not None:
+            session, self._session = self._session, None
+            with contextlib.suppress(Exception):  # a stuck close must not keep the daemon alive
+                await asyncio.wait_for(asyncio.to_thread(session.close), 5.0)
+        if self._reader is not None:
+            self._reader.stop()
+            self._reader = None
+        if self._bus is not None:
+            with contextlib.suppress(Exception):
+                self._bus.shutdown()
+            self._bus = None
+        if self.firmware is not None:
+            fw, self.firmware = self.firmware, None
+            await fw.__aexit__(None, None, None)
+        self.notifier.close()
+
+    # ------------------------------------------------------------------ CAN input (on the loop)
+    def _on_frames(self, batch: list[can.Message]) -> None:
+        protocol, est, c = self.protocol, self.estimator, self.counters
+        now = time.monotonic()
+        c.frames += len(batch)
+        for msg in batch:
+            if msg.is_error_frame:
+                c.error_frames += 1
+                continue
+            try:
+                fb = self._checker.check(protocol.decode(msg.arbitration_id, msg.is_extended_id, msg.data,
+                                                         msg.timestamp))
+            except FrameError as exc:
+                c.bad_frames[exc.reason] += 1
+                self.last_error = str(exc)
+                continue
+            c.feedback += 1
+            if fb.kind is FeedbackKind.ENCODER:
+                self._last_rx[fb.wheel] = now
+                step = est.on_encoder(fb.wheel, fb.timestamp, raw_count=fb.raw_count, counter_spec=fb.counter_spec,
+                                      position=fb.position_rad, velocity=fb.velocity_rad_s, status=fb.status)
+                if step is not None:
+                    self._on_step(step)
+            elif fb.kind is FeedbackKind.STEERING:
+                est.on_steering(fb.wheel, fb.timestamp, fb.steering_rad)
+            else:
+                self._last_hb[fb.wheel] = now
+
+    def _on_step(self, step: OdometryStep) -> None:
+        self.counters.poses += 1
+        if self.state is State.STARTING:
+            self.state = State.RUNNING
+            if self._steer_idx:  # start the flip rule from where the wheels really point
+                self._headings = np.array([self.estimator.wheels[i].steering for i in self._steer_idx])
+        if self.config.control.publish_rate is None:
+            self._publish_pose(step)
+        else:
+            self._pose_pub_step = step
+
+    def _publish_pose(self, step: OdometryStep) -> None:
+        zio = self._zio
+        if zio is None:
+            return
+        p, t = step.pose, step.twist
+        zio.pose.put(messages.encode_pose_json(step.stamp, step.seq, p.x, p.y, p.theta, t.vx, t.vy, t.wz))
+        zio.odom.put(self._odom_encoder.encode(step.stamp, p.x, p.y, p.theta, t.vx, t.vy, t.wz))
+
+    def _on_bus_error(self, exc: BaseException) -> None:
+        self._bus_ok = False
+        self._fault("bus", f"CAN bus failed: {exc}")
+        asyncio.get_running_loop().create_task(self._reconnect(), name="reconnect")
+
+    async def _reconnect(self) -> None:
+        """Reopen the bus with capped exponential backoff and jitter; odometry resumes without a jump."""
+        delay = 0.1
+        while not self._stop.is_set():
+            await asyncio.sleep(delay * (0.5 + random.random()))
+            if self._reader is not None:
+                self._reader.stop()
+            if self._bus is not None:
+                with contextlib.suppress(Exception):
+                    self._bus.shutdown()
+                self._bus = None
+            try:
+                self._open_bus()
+            except LinkError as exc:
+                self.last_error = str(exc)
+                delay = min(delay * 2, 2.0)
+                continue
+            self.estimator.rebaseline()
+            self._checker.reset()
+            self.counters.reconnects += 1
+            self.fault_reasons.pop("bus", None)
+            log.warning("CAN bus reconnected")
+            return
+
+    # ------------------------------------------------------------------ Zenoh input (on the loop)
+    def _on_cmd_sample(self, item: tuple[bytes, str, bool, float]) -> None:
+        payload, encoding, _delete, t = item
+        self.counters.stale_commands = self._cmd_slot.replaced
+        try:
+            cmd = messages.decode_cmd_vel(payload, encoding)
+        except messages.PayloadError as exc:
+            self.counters.bad_commands[exc.reason] += 1
+            self.last_error = f"cmd_vel: {exc}"
+            return
+        twist = np.array([cmd.vx, cmd.vy, cmd.wz])
+        if self.model.infeasibility(twist) > 1e-6:
+            # slip check 1 (feasibility), default action: reject; the previous command keeps its timeout
+            self.counters.refused_commands["infeasible"] += 1
+            self.last_error = (f"cmd_vel refused: ({cmd.vx}, {cmd.vy}, {cmd.wz}) violates the {self.model.name} "
+                               f"drive's sliding constraints")
+            return
+        self.counters.commands += 1
+        self._cmd, self._cmd_time = cmd, t
+
+    def _on_estop_sample(self, payload: bytes, encoding: str, delete: bool) -> None:
+        action = messages.EstopAction.ENGAGE if delete else messages.decode_estop(payload, encoding)
+        if action is messages.EstopAction.CLEAR:
+            if self._estop:
+                log.warning("e-stop cleared")
+            self._estop = False
+            self._cmd = None  # a command from before the e-stop must not resume motion
+            if self.state is State.ESTOP:
+                self.state = State.RUNNING if self.estimator.seq else State.STARTING
+            return
+        if not self._estop:
+            log.warning("e-stop engaged")
+            self.counters.estops += 1
+        self._estop = True
+        self.state = State.ESTOP
+        self._send_zero(estop=True)  # at once, not at the next control tick
+
+    # ------------------------------------------------------------------ output
+    def _send(self, msgs: list[can.Message]) -> None:
+        if self._bus is None or not self._bus_ok:
+            return
+        for m in msgs:
+            try:
+                send(self._bus, m)
+                self.counters.setpoint_frames += 1
+            except LinkError as exc:
+                self.counters.send_errors += 1
+                self.last_error = str(exc)
+
+    def _send_zero(self, estop: bool = False) -> None:
+        protocol = self.protocol
+        if protocol is None:
+            return
+        frames: list[can.Message] = []
+        if estop:
+            frames.extend(protocol.encode_estop())
+        for i in range(self.model.n_wheels):
+            frames.extend(protocol.encode_setpoint(i, 0.0, None, counter=self._next_counter(i)))
+        self._send(frames)
+
+    def _next_counter(self, i: int) -> int:
+        c = self._setpoint_counter[i]
+        self._setpoint_counter[i] = (c + 1) & 0xF
+        return c
+
+    def _fault(self, key: str, reason: str) -> None:
+        if key not in self.fault_reasons:
+            log.error("%s", reason)
+        self.fault_reasons[key] = reason
+        self.last_error = reason
+        if self.state is not State.ESTOP:
+            self.state = State.FAULT
+
+    def _check_faults(self, now: float) -> None:
+        ctl = self.config.control
+        for i in self._measured:
+            name = self.model.wheels[i].name
+            key = f"feedback:{name}"
+            if self.estimator.seq and now - self._last_rx[i] > ctl.feedback_timeout:
+                self._fault(key, f"feedback timeout: no encoder frame from wheel '{name}' for "
+                                 f"{now - self._last_rx[i]:.2f} s")
+            else:
+                self.fault_reasons.pop(key, None)
+            if self._hb_expected[i]:
+                key = f"heartbeat:{name}"
+                if self.estimator.seq and now - self._last_hb[i] > ctl.heartbeat_timeout:
+                    self._fault(key, f"heartbeat lost: drive of wheel '{name}'")
+                else:
+                    self.fault_reasons.pop(key, None)
+        if not self.fault_reasons and self.state is State.FAULT:
+            self.state = State.RUNNING
+
+    # ------------------------------------------------------------------ tasks
+    async def _control_loop(self) -> None:
+        period = 1.0 / self.config.control.control_rate
+        timeout = self.config.control.cmd_vel_timeout
+        protocol = self.protocol
+        assert protocol is not None
+        next_t = time.monotonic()
+        while True:
+            now = time.monotonic()
+            self._control_beat = now
+            self._check_faults(now)
+            cmd = self._cmd
+            if cmd is not None and timeout > 0 and now - self._cmd_time > timeout:
+                cmd = self._cmd = None  # cmd_vel_timeout: zero until a fresh command arrives
+            if self._estop:
+                self._send_zero(estop=True)
+            elif self.state is not State.RUNNING or cmd is None:
+                self._send_zero()
+            else:
+                inv = self.model.inverse(np.array([cmd.vx, cmd.vy, cmd.wz]), steering=self._headings)
+                self._headings = inv.steering
+                frames: list[can.Message] = []
+                try:
+                    k = 0
+                    for i in range(self.model.n_wheels):
+                        heading = None
+                        if self.model.wheels[i].type is WheelType.STEERABLE:
+                            heading = float(inv.steering[k])
+                            k += 1
+                        frames.extend(protocol.encode_setpoint(i, float(inv.wheel_speeds[i]), heading,
+                                                               counter=self._next_counter(i)))
+                except FrameError as exc:  # a setpoint the DBC cannot carry: stop rather than clip
+                    self.counters.refused_commands["range"] += 1
+                    self.last_error = f"setpoint refused: {exc}"
+                    self._cmd = None
+                    self._send_zero()
+                else:
+                    self._send(frames)
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < -period:  # overrun by more than a period: re-phase instead of bursting
+                next_t = time.monotonic()
+                delay = 0.0
+            await asyncio.sleep(max(0.0, delay))
+
+    async def _heartbeat_loop(self) -> None:
+        protocol = self.protocol
+        assert protocol is not None
+        period = 1.0 / self.config.control.heartbeat_rate
+        while True:
+            running = self.state is State.RUNNING
+            try:  # amr_drive: a drive only drives while the host says OPERATIONAL
+                frames = protocol.encode_heartbeat("OPERATIONAL" if running else "STANDBY", self._hb_counter)
+            except FrameError:  # a custom DBC without those names: amr_drive's numbers
+                frames = protocol.encode_heartbeat(2 if running else 1, self._hb_counter)
+            self._hb_counter = (self._hb_counter + 1) & 0xF
+            self._send(frames)
+            await asyncio.sleep(period)
+
+    async def _publish_loop(self) -> None:
+        rate = self.config.control.publish_rate
+        if rate is None:
+            return
+        while True:
+            step, self._pose_pub_step = self._pose_pub_step, None
+            if step is not None:
+                self._publish_pose(step)
+            await asyncio.sleep(1.0 / rate)
+
+    async def _status_loop(self) -> None:
+        period = 1.0 / self.config.control.status_rate
+        last_line = time.monotonic()
+        last_frames = 0
+        while True:
+            await asyncio.sleep(period)
+            if self._zio is not None:
+                self._zio.status.put(messages.encode_json(self.status_dict()))
+                self._zio.wheels.put(messages.encode_json(self.wheels_dict()))
+            now = time.monotonic()
+            if self.status_line is not None and now - last_line >= 1.0:
+                rate = (self.counters.frames - last_frames) / (now - last_line)
+                last_line, last_frames = now, self.counters.frames
+                p = self.estimator.pose
+                self.status_line(f"pose x={p.x:+.3f} m y={p.y:+.3f} m θ={p.theta:+.3f} rad | "
+                                 f"{rate:.0f} frames/s | {self.state.value}"
+                                 + (f" | {self.last_error}" if self.state is State.FAULT else ""))
+
+    async def _watchdog_loop(self) -> None:
+        interval = self.notifier.watchdog_interval()
+        if interval is None:
+            return
+        limit = max(3.0 / self.config.control.control_rate, interval)
+        while True:
+            # ping only while the control loop is alive: a stuck loop stops the pings and systemd restarts us
+            if time.monotonic() - self._control_beat < limit:
+                self.notifier.watchdog()
+            await asyncio.sleep(interval)
+
+    # ------------------------------------------------------------------ observability
+    def status_dict(self) -> dict[str, Any]:
+        return {
+            "state": self.state.value,
+            "robot": self.config.robot.name,
+            "drive": self.model.name,
+            "counters": self.counters.as_dict(),
+            "last_error": self.last_error,
+            "faults": dict(self.fault_reasons),
+            "checks": {"estop": self._estop, "feedback_ok": not any(k.startswith("feedback")
+                                                                     for k in self.fault_reasons),
+                       "bus_ok": self._bus_ok},
+        }
+
+    def wheels_dict(self) -> list[dict[str, Any]]:
+        now = time.monotonic()
+        out = []
+        for i, (w, s) in enumerate(zip(self.model.wheels, self.estimator.wheels, strict=True)):
+            age = now - self._last_rx[i]
+            out.append({"name": w.name, "speed": s.velocity, "position": s.position,
+                        "steering": s.steering if w.type is WheelType.STEERABLE else None,
+                        "age": age if math.isfinite(age) else None, "status": s.status})
+        return out
+
+    @property
+    def pose(self):
+        return self.estimator.pose

@@ -1,0 +1,86 @@
+"""The bridge's Zenoh key space: declares publishers, subscribers, queryables and the liveliness token.
+
+Key space under the prefix (default ``amr/<robot name>``)::
+
+    …/pose     out        JSON pose + twist, on every odometry step (or at publish_rate)
+    …/odom     out        CDR nav_msgs/msg/Odometry (ROS 2 wire format)
+    …/wheels   out        JSON per wheel
+    …/status   out+query  JSON state, counters, last error, per-check flags
+    …/cmd_vel  in         JSON {"vx","vy","wz"} or CDR geometry_msgs/msg/Twist
+    …/estop    in         any sample engages the latched e-stop; only {"clear": true} clears it
+    …/config   query      the effective configuration as JSON
+    …/alive    liveliness present while the service runs
+
+Callbacks run on Zenoh's threads: they copy the bytes and hand them to the loop, nothing else.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+log = logging.getLogger(__name__)
+
+KEYS = ("pose", "odom", "wheels", "status", "cmd_vel", "estop", "config", "alive")
+
+
+class ZenohEndpoints:
+    """Everything the bridge declares on one session; ``close()`` undeclares in reverse, twice is safe."""
+
+    def __init__(self, session: zenoh.Session, prefix: str) -> None:
+        self.session = session
+        self.prefix = prefix.rstrip("/")
+        self._declared: list[Any] = []
+        self.pose: Any = None
+        self.odom: Any = None
+        self.wheels: Any = None
+        self.status: Any = None
+
+    def key(self, name: str) -> str:
+        return f"{self.prefix}/{name}"
+
+    def declare(self, *, on_cmd_vel: Callable[[bytes, str, bool], None],
+                on_estop: Callable[[bytes, str, bool], None],
+                status_reply: Callable[[], bytes], config_reply: Callable[[], bytes]) -> None:
+        s = self.session
+        json_enc = zenoh.Encoding.APPLICATION_JSON
+        self.pose = self._keep(s.declare_publisher(self.key("pose"), encoding=json_enc))
+        self.odom = self._keep(s.declare_publisher(self.key("odom"), encoding=zenoh.Encoding.APPLICATION_CDR))
+        self.wheels = self._keep(s.declare_publisher(self.key("wheels"), encoding=json_enc))
+        self.status = self._keep(s.declare_publisher(self.key("status"), encoding=json_enc))
+
+        def sample_cb(handler: Callable[[bytes, str, bool], None]) -> Callable[[zenoh.Sample], None]:
+            def cb(sample: zenoh.Sample) -> None:  # Zenoh thread: copy and hand over only
+                handler(sample.payload.to_bytes(), str(sample.encoding), sample.kind == zenoh.SampleKind.DELETE)
+            return cb
+
+        self._keep(s.declare_subscriber(self.key("cmd_vel"), sample_cb(on_cmd_vel)))
+        self._keep(s.declare_subscriber(self.key("estop"), sample_cb(on_estop)))
+
+        def replier(make: Callable[[], bytes]) -> Callable[[zenoh.Query], None]:
+            def cb(query: zenoh.Query) -> None:
+                try:
+                    query.reply(query.key_expr, make(), encoding=json_enc)
+                except Exception as exc:  # a failing reply must not kill Zenoh's thread
+                    log.warning("query reply on %s failed: %s", query.key_expr, exc)
+            return cb
+
+        self._keep(s.declare_queryable(self.key("status"), replier(status_reply)))
+        self._keep(s.declare_queryable(self.key("config"), replier(config_reply)))
+        self._keep(s.liveliness().declare_token(self.key("alive")))
+
+    def _keep(self, entity: Any) -> Any:
+        self._declared.append(entity)
+        return entity
+
+    def close(self) -> None:
+        """Undeclare everything (liveliness token first: peers see the service go at once)."""
+        while self._declared:
+            entity = self._declared.pop()
+            with contextlib.suppress(Exception):
+                entity.undeclare()
+        self.pose = self.odom = self.wheels = self.status = None
