@@ -9,6 +9,9 @@ Shape (every key but ``drive.type`` and the drive's geometry has a default)::
     protocol: {profile: amr_drive, dbc: null, wheels: {left: {node_id: 1, gear_ratio: 1.0}, ...}}
     zenoh:    {mode: peer, listen: [tcp/127.0.0.1:7447], connect: [], config_file: null, key_prefix: null}
     control:  {control_rate: 50, publish_rate: null, cmd_vel_timeout: 0.5, ...}
+    limits:   {linear: {x: {max_velocity: 1.0, max_acceleration: 2.0, ...}}, angular: {z: {...}},
+               max_wheel_speed: 40, steering: {min_angle, max_angle, max_rate}}
+    safety:   {infeasible: reject, traction: {mu: 0.6}, residual: {...}, tracking: {...}}
     sim:      {time_constant: 0.05, ...}
 
 Parameter names follow ros2_controllers where the concept is the same. Errors are ConfigError naming the
@@ -29,6 +32,7 @@ from amrbridge.kinematics.drives import PRESETS, DriveType
 from amrbridge.kinematics.model import Coupling, DriveModel, SteeringGroup
 from amrbridge.kinematics.wheels import Wheel, WheelType, beta_from_heading
 from amrbridge.odometry import Integration
+from amrbridge.safety.config import Limits, Safety, nan_to_none
 from amrbridge.schema import spec
 from amrbridge.yamldoc import YamlDoc, load_yaml, parse_yaml
 
@@ -115,6 +119,8 @@ class Config:
     zenoh: Any
     control: ControlSection
     sim: SimSection
+    limits: Limits = field(default_factory=Limits)
+    safety: Safety = field(default_factory=Safety)
     source: str = "<embedded default>"
     raw: Mapping[str, Any] = field(default_factory=dict, repr=False)
 
@@ -134,6 +140,8 @@ class Config:
             "protocol": _plain(self.protocol),
             "zenoh": self.zenoh.as_dict() | {"key_prefix": self.key_prefix},
             "control": _plain(self.control),
+            "limits": _plain(self.limits),
+            "safety": _plain(self.safety),
             "sim": _plain(self.sim),
         }
         return d
@@ -318,7 +326,7 @@ def _parse_zenoh(doc: YamlDoc, m: Any) -> Any:
 
 
 # ---------------------------------------------------------------------------------------------- entry points
-_SECTIONS = ("robot", "drive", "can", "protocol", "zenoh", "control", "sim")
+_SECTIONS = ("robot", "drive", "can", "protocol", "zenoh", "control", "limits", "safety", "sim")
 
 
 def config_from_doc(doc: YamlDoc) -> Config:
@@ -344,6 +352,8 @@ def config_from_doc(doc: YamlDoc) -> Config:
         zenoh=_parse_zenoh(doc, data.get("zenoh")),
         control=schema.build(ControlSection, doc, "control", data.get("control")),
         sim=sim,
+        limits=schema.build(Limits, doc, "limits", nan_to_none(data.get("limits"))),
+        safety=schema.build(Safety, doc, "safety", nan_to_none(data.get("safety"))),
         source=doc.source,
         raw=data,
     )

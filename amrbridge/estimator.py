@@ -79,6 +79,11 @@ class Estimator:
         self._set_stamp = -math.inf
         self.last: OdometryStep | None = None
 
+    @property
+    def steering(self) -> np.ndarray:
+        """Latest measured headings of the steerable wheels, in order [rad]."""
+        return self._steering
+
     # ------------------------------------------------------------------ input
     def on_encoder(self, wheel: int, stamp: float, *, raw_count: int | None = None, counter_spec=None,
                    position: float | None = None, velocity: float | None = None,

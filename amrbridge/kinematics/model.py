@@ -187,6 +187,11 @@ class DriveModel:
         return tuple(self.wheels[i] for i in self._steer_idx)
 
     @property
+    def steer_indices(self) -> tuple[int, ...]:
+        """Indices (in wheel order) of the steerable wheels."""
+        return self._steer_idx
+
+    @property
     def castors(self) -> tuple[Wheel, ...]:
         return tuple(self.wheels[i] for i in self._castor_idx)
 

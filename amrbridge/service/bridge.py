@@ -37,6 +37,7 @@ from amrbridge.config import Config
 from amrbridge.errors import LinkError
 from amrbridge.estimator import Estimator, OdometryStep
 from amrbridge.kinematics.wheels import WheelType
+from amrbridge.safety import Action, CommandGate, Infeasible, SlipFlag, TrackingCheck, redundancy, residual_check
 from amrbridge.service.handoff import LatestSlot, to_loop
 from amrbridge.service.status import Counters, State
 from amrbridge.systemd import Notifier
@@ -77,7 +78,13 @@ class Bridge:
         self._last_rx = np.full(n, -math.inf)  # monotonic receive time of each wheel's encoder frame
         self._last_hb = np.full(n, -math.inf)
         self._hb_expected = [False] * n
-        self._headings = self.model.default_steering()  # commanded headings (flip rule reference)
+        self.gate = CommandGate(self.model, config.limits, config.safety)
+        self._redundant = redundancy(self.model) > 0
+        self._tracking = TrackingCheck(self.model.wheel_names, config.safety.tracking.tolerance,
+                                       config.safety.tracking.window)
+        self.flags: dict[str, SlipFlag] = {}  # slip checks flagged right now, by check name
+        self._commanded = np.zeros(n)  # wheel speeds last sent [rad/s]
+        self._last_notes: tuple[str, ...] = ()
         self._setpoint_counter = [0] * n
         self._hb_counter = 0
         self._cmd: messages.Command | None = None
@@ -229,7 +236,8 @@ class Bridge:
         if self.state is State.STARTING:
             self.state = State.RUNNING
             if self._steer_idx:  # start the flip rule from where the wheels really point
-                self._headings = np.array([self.estimator.wheels[i].steering for i in self._steer_idx])
+                self.gate.headings = np.array([self.estimator.wheels[i].steering for i in self._steer_idx])
+        self._slip_checks(step)
         if self.config.control.publish_rate is None:
             self._publish_pose(step)
         else:
@@ -242,6 +250,38 @@ class Bridge:
         p, t = step.pose, step.twist
         zio.pose.put(messages.encode_pose_json(step.stamp, step.seq, p.x, p.y, p.theta, t.vx, t.vy, t.wz))
         zio.odom.put(self._odom_encoder.encode(step.stamp, p.x, p.y, p.theta, t.vx, t.vy, t.wz))
+
+    def _slip_checks(self, step: OdometryStep) -> None:
+        """Checks 3 (residual) and 4 (commanded vs measured) on every odometry step."""
+        sc = self.config.safety
+        flag = None
+        if self._redundant:
+            steering = self.estimator.steering if self._steer_idx else None
+            flag = residual_check(self.model, step.wheel_speeds, steering, step.residual, sc.residual.threshold)
+        self._set_flag("residual", flag)
+        if sc.residual.downweight:
+            w = None
+            if flag is not None and flag.wheel is not None:
+                w = np.ones(self.model.n_wheels)
+                w[self.model.wheel_names.index(flag.wheel)] = 0.0
+            self.estimator.weights = w
+        measured = np.fromiter((w.velocity for w in self.estimator.wheels), float, self.model.n_wheels)
+        tflags = self._tracking.update(time.monotonic(), self._commanded, measured)
+        self._set_flag("tracking", tflags[0] if tflags else None)
+
+    def _set_flag(self, check: str, flag: SlipFlag | None) -> None:
+        if flag is None:
+            self.flags.pop(check, None)
+            return
+        if check not in self.flags:
+            log.warning("slip check %s: %s", check, flag.detail)
+            self.counters.slip[check] += 1
+        self.flags[check] = flag
+        self.last_error = flag.detail
+
+    def _flagged_actions(self) -> tuple[Action, ...]:
+        sc = self.config.safety
+        return tuple({"residual": sc.residual.action, "tracking": sc.tracking.action}[c] for c in self.flags)
 
     def _on_bus_error(self, exc: BaseException) -> None:
         self._bus_ok = False
@@ -276,14 +316,20 @@ class Bridge:
     def _on_cmd_sample(self, item: tuple[bytes, str, bool, float]) -> None:
         payload, encoding, _delete, t = item
         self.counters.stale_commands = self._cmd_slot.replaced
+        caps = self.config.safety.commands
         try:
-            cmd = messages.decode_cmd_vel(payload, encoding)
+            cmd = messages.decode_cmd_vel(payload, encoding, max_bytes=caps.max_payload)
         except messages.PayloadError as exc:
             self.counters.bad_commands[exc.reason] += 1
             self.last_error = f"cmd_vel: {exc}"
             return
+        if max(abs(cmd.vx), abs(cmd.vy)) > caps.max_linear or abs(cmd.wz) > caps.max_angular:
+            self.counters.bad_commands["cap"] += 1
+            self.last_error = (f"cmd_vel: ({cmd.vx}, {cmd.vy}, {cmd.wz}) beyond the caps "
+                               f"{caps.max_linear} m/s, {caps.max_angular} rad/s")
+            return
         twist = np.array([cmd.vx, cmd.vy, cmd.wz])
-        if self.model.infeasibility(twist) > 1e-6:
+        if self.config.safety.infeasible is Infeasible.REJECT and self.model.infeasibility(twist) > 1e-6:
             # slip check 1 (feasibility), default action: reject; the previous command keeps its timeout
             self.counters.refused_commands["infeasible"] += 1
             self.last_error = (f"cmd_vel refused: ({cmd.vx}, {cmd.vy}, {cmd.wz}) violates the {self.model.name} "
@@ -325,11 +371,34 @@ class Bridge:
         protocol = self.protocol
         if protocol is None:
             return
+        self.gate.reset()
+        self._commanded[:] = 0.0
         frames: list[can.Message] = []
         if estop:
             frames.extend(protocol.encode_estop())
         for i in range(self.model.n_wheels):
             frames.extend(protocol.encode_setpoint(i, 0.0, None, counter=self._next_counter(i)))
+        self._send(frames)
+
+    def _send_setpoints(self, speeds: np.ndarray, steering: np.ndarray) -> None:
+        protocol = self.protocol
+        assert protocol is not None
+        frames: list[can.Message] = []
+        try:
+            k = 0
+            for i in range(self.model.n_wheels):
+                heading = None
+                if self.model.wheels[i].type is WheelType.STEERABLE:
+                    heading = float(steering[k])
+                    k += 1
+                frames.extend(protocol.encode_setpoint(i, float(speeds[i]), heading, counter=self._next_counter(i)))
+        except FrameError as exc:  # a setpoint the DBC cannot carry: stop rather than clip
+            self.counters.refused_commands["range"] += 1
+            self.last_error = f"setpoint refused: {exc}"
+            self._cmd = None
+            self._send_zero()
+            return
+        self._commanded[:] = speeds
         self._send(frames)
 
     def _next_counter(self, i: int) -> int:
@@ -383,25 +452,13 @@ class Bridge:
             elif self.state is not State.RUNNING or cmd is None:
                 self._send_zero()
             else:
-                inv = self.model.inverse(np.array([cmd.vx, cmd.vy, cmd.wz]), steering=self._headings)
-                self._headings = inv.steering
-                frames: list[can.Message] = []
-                try:
-                    k = 0
-                    for i in range(self.model.n_wheels):
-                        heading = None
-                        if self.model.wheels[i].type is WheelType.STEERABLE:
-                            heading = float(inv.steering[k])
-                            k += 1
-                        frames.extend(protocol.encode_setpoint(i, float(inv.wheel_speeds[i]), heading,
-                                                               counter=self._next_counter(i)))
-                except FrameError as exc:  # a setpoint the DBC cannot carry: stop rather than clip
-                    self.counters.refused_commands["range"] += 1
-                    self.last_error = f"setpoint refused: {exc}"
+                out = self.gate.step(np.array([cmd.vx, cmd.vy, cmd.wz]), period, flagged=self._flagged_actions())
+                self._last_notes = out.notes
+                if out.refused is not None:
+                    self.counters.refused_commands[out.refused.split(":")[0]] += 1
+                    self.last_error = f"command refused: {out.refused}"
                     self._cmd = None
-                    self._send_zero()
-                else:
-                    self._send(frames)
+                self._send_setpoints(out.wheel_speeds, out.steering)
             next_t += period
             delay = next_t - time.monotonic()
             if delay < -period:  # overrun by more than a period: re-phase instead of bursting
@@ -471,9 +528,13 @@ class Bridge:
             "counters": self.counters.as_dict(),
             "last_error": self.last_error,
             "faults": dict(self.fault_reasons),
-            "checks": {"estop": self._estop, "feedback_ok": not any(k.startswith("feedback")
-                                                                     for k in self.fault_reasons),
-                       "bus_ok": self._bus_ok},
+            "checks": {"estop": self._estop,
+                       "feedback_ok": not any(k.startswith("feedback") for k in self.fault_reasons),
+                       "heartbeat_ok": not any(k.startswith("heartbeat") for k in self.fault_reasons),
+                       "bus_ok": self._bus_ok,
+                       "slip": {c: {"wheel": f.wheel, "value": f.value, "detail": f.detail}
+                                for c, f in self.flags.items()},
+                       "command_path": list(self._last_notes)},
         }
 
     def wheels_dict(self) -> list[dict[str, Any]]:

@@ -31,6 +31,7 @@ class Counters:
     send_errors: int = 0
     estops: int = 0
     reconnects: int = 0
+    slip: Counter = field(default_factory=Counter)  # times each slip check was raised
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -39,4 +40,5 @@ class Counters:
             "bad_commands": dict(self.bad_commands), "stale_commands": self.stale_commands,
             "refused_commands": dict(self.refused_commands), "setpoint_frames": self.setpoint_frames,
             "send_errors": self.send_errors, "estops": self.estops, "reconnects": self.reconnects,
+            "slip": dict(self.slip),
         }

@@ -1,0 +1,84 @@
+"""Slip checks on the feedback: 3. forward-kinematics residual, 4. commanded vs measured wheel speed.
+
+Check 3 needs more wheel measurements than degrees of freedom (skid-steer, mecanum, omni with > 3 wheels,
+steered, Ackermann with four encoders): then slip-free feedback has a zero residual. The culprit is found
+by leaving each wheel out in turn: the wheel whose removal explains the residual is named; when every
+removal explains it equally (one redundant measurement, e.g. a 4-wheel mecanum) no wheel can be singled
+out and the check says so.
+
+Check 4 works on every drive: a wheel whose measured speed stays further than ``tolerance`` from its
+setpoint for longer than ``window`` is slipping (spinning above) or stalled/locked (below).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from amrbridge.kinematics.model import DriveModel
+
+
+@dataclass(frozen=True)
+class SlipFlag:
+    check: str  # "residual" | "tracking"
+    wheel: str | None  # None: slip seen but not attributable to one wheel
+    value: float  # residual [m/s] or speed error [rad/s]
+    detail: str
+
+
+def redundancy(model: DriveModel, steering: np.ndarray | None = None) -> int:
+    """Rows of the forward system beyond its rank: 0 means the residual can never show slip."""
+    a, _ = model._stack(steering)  # noqa: SLF001 — the model's own row stack, read-only
+    return int(a.shape[0] - np.linalg.matrix_rank(a))
+
+
+def residual_check(model: DriveModel, speeds: np.ndarray, steering: np.ndarray | None, residual: float,
+                   threshold: float) -> SlipFlag | None:
+    """Check 3 for one odometry step (``residual`` from the same forward solve)."""
+    if residual <= threshold:
+        return None
+    n = model.n_wheels
+    left_out = np.empty(n)
+    for i in range(n):
+        w = np.ones(n)
+        w[i] = 0.0
+        left_out[i] = model.forward(speeds, steering, weights=w).residual
+    best = int(np.argmin(left_out))
+    others = np.delete(left_out, best)
+    if left_out[best] <= threshold and (others.size == 0 or float(others.min()) > threshold):
+        name = model.wheels[best].name
+        return SlipFlag("residual", name, residual,
+                        f"wheel '{name}' disagrees with the others: residual {residual:.3f} m/s")
+    return SlipFlag("residual", None, residual,
+                    f"wheel speeds inconsistent (residual {residual:.3f} m/s); no single wheel explains it")
+
+
+class TrackingCheck:
+    """Check 4: per wheel, how long |measured − commanded| > tolerance has lasted."""
+
+    def __init__(self, names: tuple[str, ...], tolerance: float, window: float) -> None:
+        self.names = names
+        self.tolerance = tolerance
+        self.window = window
+        self._since = [None] * len(names)
+
+    def update(self, now: float, commanded: np.ndarray, measured: np.ndarray) -> list[SlipFlag]:
+        flags = []
+        for i, name in enumerate(self.names):
+            err = float(measured[i] - commanded[i])
+            if abs(err) <= self.tolerance:
+                self._since[i] = None
+                continue
+            if self._since[i] is None:
+                self._since[i] = now
+            if now - self._since[i] >= self.window:
+                kind = "spinning faster than commanded (slip)" if abs(measured[i]) > abs(commanded[i]) \
+                    else "slower than commanded (stall or locked)"
+                flags.append(SlipFlag("tracking", name, err,
+                                      f"wheel '{name}' {kind}: {measured[i]:.2f} vs {commanded[i]:.2f} rad/s "
+                                      f"for {now - self._since[i]:.2f} s"))
+        return flags
+
+    def reset(self) -> None:
+        self._since = [None] * len(self.names)
