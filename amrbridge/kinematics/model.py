@@ -73,7 +73,7 @@ class ForwardResult:
 
     Attributes:
         twist: (vx, vy, wz) [m/s, m/s, rad/s] in the robot frame.
-        residual: ‖A·ξ̇ − b‖ over all rows [m/s]; 0 for consistent feedback.
+        residual: ‖W^½(A·ξ̇ − b)‖ over all rows [m/s] (W = the weights, 1 without); 0 for consistent feedback.
         wheel_residuals: per wheel, the norm of its rows' residuals [m/s] (which wheel disagrees).
         rank: rank of the stacked system; < 3 means part of the twist is unobservable (set to 0).
     """
@@ -266,15 +266,19 @@ class DriveModel:
             aw, bw = a * sw[:, None], b * sw
             twist = np.linalg.pinv(aw, rcond=1e-9) @ bw
         elif pinv is not None:
+            sw, aw = None, a
             twist = pinv @ b
         else:
+            sw, aw = None, a
             twist = np.linalg.pinv(a, rcond=1e-9) @ b
         res = a @ twist - b
         per_wheel = np.zeros(self.n_wheels)
         for (i, _), r in zip(owners, res, strict=True):
             per_wheel[i] += r * r
-        return ForwardResult(twist=twist, residual=float(np.sqrt(res @ res)),
-                             wheel_residuals=np.sqrt(per_wheel), rank=_rank(a))
+        # the residual of the weighted problem (a wheel weighted 0 does not count); per wheel: unweighted
+        res_w = res if sw is None else res * sw
+        return ForwardResult(twist=twist, residual=float(np.sqrt(res_w @ res_w)),
+                             wheel_residuals=np.sqrt(per_wheel), rank=_rank(aw))
 
     # ------------------------------------------------------------------ inverse
 

@@ -28,9 +28,16 @@ class SlipFlag:
 
 
 def redundancy(model: DriveModel, steering: np.ndarray | None = None) -> int:
-    """Rows of the forward system beyond its rank: 0 means the residual can never show slip."""
-    a, _ = model._stack(steering)  # noqa: SLF001 — the model's own row stack, read-only
-    return int(a.shape[0] - np.linalg.matrix_rank(a))
+    """Wheel measurements beyond what the twist needs: 0 means the residual can never show slip.
+
+    = rolling rows − (rank of all rows − rank of the sliding rows): the sliding constraints fix part of the
+    twist by themselves; the measurements must only determine the rest (differential: 2 − (3 − 1) = 0).
+    """
+    a, owners = model._stack(steering)  # noqa: SLF001 — the model's own row stack, read-only
+    rolling = sum(1 for _, kind in owners if kind == 0)
+    sliding = a[[k for k, (_, kind) in enumerate(owners) if kind == 1]]
+    rank_s = int(np.linalg.matrix_rank(sliding)) if sliding.size else 0
+    return int(rolling - (np.linalg.matrix_rank(a) - rank_s))
 
 
 def residual_check(model: DriveModel, speeds: np.ndarray, steering: np.ndarray | None, residual: float,
