@@ -53,7 +53,8 @@ def residual_check(model: DriveModel, speeds: np.ndarray, steering: np.ndarray |
         left_out[i] = model.forward(speeds, steering, weights=w).residual
     best = int(np.argmin(left_out))
     others = np.delete(left_out, best)
-    if left_out[best] <= threshold and (others.size == 0 or float(others.min()) > threshold):
+    # named only when leaving this one wheel out explains the residual clearly better than any other
+    if left_out[best] <= threshold and (others.size == 0 or left_out[best] < 0.25 * float(others.min())):
         name = model.wheels[best].name
         return SlipFlag("residual", name, residual,
                         f"wheel '{name}' disagrees with the others: residual {residual:.3f} m/s")
