@@ -375,3 +375,33 @@ def load_config(path: str | Path | None = None) -> Config:
 def load_config_text(text: str, source: str = "<string>") -> Config:
     """Validate a robot configuration given as YAML text (tests, ``…/config`` round trips)."""
     return config_from_doc(parse_yaml(text, source=source))
+
+
+def reference_markdown() -> str:
+    """The parameter reference (docs/configuration.md), generated from the declarations above."""
+    from amrbridge.kinematics.drives import PRESETS
+
+    out = ["# Configuration reference", "",
+           "Generated from the parameter declarations (`amrbridge/config.py`, `amrbridge/safety/config.py`,",
+           "`amrbridge/kinematics/drives.py`); `tests/test_docs.py` fails when this file drifts from them.", "",
+           "## drive (per type)", "", "| type | parameters |", "|---|---|"]
+    for kind, preset in PRESETS.items():
+        params = ", ".join(f"`{p.name}` [{p.unit}]" + (f" = {p.default}" if p.default is not None else "")
+                           for p in preset.params)
+        out.append(f"| `{kind.value}` | {params} |")
+    out += ["| `generic` | `wheels`: list of `{name, type, alpha, l, radius, beta or heading, gamma, offset, "
+            "measured, skid}`, `steering_groups`: list of `{coupling: ackermann or parallel, wheels}` |", "",
+            "Every drive also takes `odometry.integration` (exact, rk2, euler) and may override a preset wheel's "
+            "geometry by name under `wheels`.", ""]
+    from amrbridge.safety.config import Limits, Safety
+
+    for name, cls in [("robot", RobotSection), ("can", CanSection), ("control", ControlSection),
+                      ("limits", Limits), ("safety", Safety), ("sim", SimSection)]:
+        out += [f"## {name}", "", "| key | default | unit | meaning |", "|---|---|---|---|"]
+        for path, default, unit, doc in schema.describe(cls, name + "."):
+            out.append(f"| `{path}` | {default} | {unit} | {doc.replace('|', '/')} |")
+        out.append("")
+    out += ["## protocol and zenoh", "",
+            "See the README: `protocol` maps every drive wheel to its CAN node (`amrbridge/can/mapping.py`), "
+            "`zenoh` sets the session (`amrbridge/transport/zenoh_config.py`).", ""]
+    return "\n".join(out)

@@ -69,7 +69,7 @@ class TractionSettings:
 @dataclass(frozen=True)
 class ResidualSettings:
     threshold: float = spec(0.05, unit="m/s", doc="forward-kinematics residual that flags slip", rule="gt0")
-    action: Action = spec(Action.WARN)
+    action: Action = spec(Action.WARN, doc="warn | limit | stop while flagged")
     downweight: bool = spec(True, doc="odometry ignores the wheel named by the check while flagged")
 
 
@@ -77,7 +77,7 @@ class ResidualSettings:
 class TrackingSettings:
     tolerance: float = spec(2.0, unit="rad/s", doc="measured vs commanded wheel speed", rule="gt0")
     window: float = spec(0.5, unit="s", doc="how long the error must last", rule="gt0")
-    action: Action = spec(Action.STOP)
+    action: Action = spec(Action.STOP, doc="warn | limit | stop while flagged")
 
 
 @dataclass(frozen=True)

@@ -23,14 +23,17 @@ from amrbridge.schema import spec
 
 @dataclass(frozen=True)
 class AxisLimits:
-    max_velocity: float | None = spec(None, unit="m/s or rad/s", rule="ge0")
-    min_velocity: float | None = spec(None, unit="m/s or rad/s")
-    max_acceleration: float | None = spec(None, unit="/s^2", rule="gt0")
-    max_deceleration: float | None = spec(None, unit="/s^2", rule="gt0")
-    max_acceleration_reverse: float | None = spec(None, unit="/s^2", rule="gt0")
-    max_deceleration_reverse: float | None = spec(None, unit="/s^2", rule="gt0")
-    max_jerk: float | None = spec(None, unit="/s^3", rule="gt0")
-    min_jerk: float | None = spec(None, unit="/s^3")
+    max_velocity: float | None = spec(None, unit="m/s or rad/s", doc="upper velocity bound", rule="ge0")
+    min_velocity: float | None = spec(None, unit="m/s or rad/s", doc="lower velocity bound (default −max)")
+    max_acceleration: float | None = spec(None, unit="/s^2", doc="|v| growing, moving forward", rule="gt0")
+    max_deceleration: float | None = spec(None, unit="/s^2", doc="|v| shrinking, forward (default: max_acceleration)",
+                                         rule="gt0")
+    max_acceleration_reverse: float | None = spec(None, unit="/s^2", doc="|v| growing, backwards (default: forward)",
+                                                 rule="gt0")
+    max_deceleration_reverse: float | None = spec(None, unit="/s^2", doc="|v| shrinking, backwards (default: forward)",
+                                                 rule="gt0")
+    max_jerk: float | None = spec(None, unit="/s^3", doc="upper bound of the change of acceleration", rule="gt0")
+    min_jerk: float | None = spec(None, unit="/s^3", doc="lower bound (default −max_jerk)")
 
     def __post_init__(self) -> None:
         lo, hi = self.min_velocity, self.max_velocity
