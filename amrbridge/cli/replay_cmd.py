@@ -1,0 +1,223 @@
+"""``amrbridge replay``: odometry from a recorded CAN log (candump ``.log``, ``.asc``, ``.blf``, …).
+
+The log is read with python-can's ``can.LogReader`` (format from the suffix, ``.gz`` allowed), every frame
+goes through the robot's protocol and the estimator (:func:`amrbridge.replay.replay`) and the final pose
+is printed as one JSON line::
+
+    {"x": 1.66, "y": 1.55, "theta": 1.5, "frames": 1503, "steps": 500, "duration": 5.01,
+     "used": 1503, "ignored": 0, "bad": {}}
+
+``--csv`` writes the trajectory (``t,x,y,theta,vx,vy,wz``, one row per odometry step), ``--plot`` a PNG of
+the path (needs matplotlib: ``pip install amrbridge[plot]``). A progress bar goes to stderr when it is a
+terminal (or with ``--progress``), never with ``--quiet``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+from typing import TextIO
+
+from amrbridge.cli.common import add_config_argument, config_of, print_json
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_config_argument(p)
+    p.add_argument("log", metavar="LOG", help="recorded CAN log: candump .log, .asc, .blf (.csv, .trc; "
+                                              "optionally .gz)")
+    p.add_argument("--csv", metavar="OUT.csv", default=None, help="write the trajectory as CSV")
+    p.add_argument("--plot", metavar="OUT.png", default=None, help="write a PNG of the path (matplotlib)")
+    p.add_argument("--progress", action="store_true", help="progress bar on stderr even if it is no TTY")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+
+
+def main(args: argparse.Namespace) -> int:
+    from amrbridge.can.protocol import compile_protocol
+    from amrbridge.cli import UsageError
+    from amrbridge.errors import AmrBridgeError
+    from amrbridge.replay import replay
+
+    cfg = config_of(args)
+    protocol = compile_protocol(cfg.protocol)
+    plt = _pyplot() if args.plot else None  # fail before the (possibly long) replay
+    path = Path(args.log)
+    reader = _open_log(path, UsageError)
+    bar = None
+    if not args.quiet and (args.progress or sys.stderr.isatty()):
+        bar = ProgressBar(sys.stderr, _position_probe(reader), _size(path))
+    try:
+        with reader:
+            result = replay(reader, protocol, cfg.drive.model, cfg.drive.odometry.integration,
+                            progress=bar)
+    except Exception as exc:  # python-can's readers raise whatever their parser hits on a malformed file
+        if bar is not None:
+            bar.clear()
+        if isinstance(exc, AmrBridgeError):
+            raise
+        raise UsageError(f"{path}: cannot read the log ({_describe(exc)})") from None
+    if bar is not None:
+        bar.finish(result.frames)
+    if result.frames == 0:
+        raise UsageError(f"{path}: no CAN frames in the log (empty, or not a valid {path.suffix} file)")
+    if result.used == 0:
+        print(f"warning: none of the {result.frames} frames of {path} is one the protocol of "
+              f"{cfg.source} receives ({cfg.protocol.profile}): the pose did not move", file=sys.stderr)
+    if args.csv:
+        write_csv(result, args.csv, UsageError)
+    if plt is not None:
+        write_plot(result, args.plot, plt, title=f"{cfg.robot.name}: {path.name}", usage_error=UsageError)
+    print_json(result.summary())
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- input
+def _open_log(path: Path, usage_error: type[Exception]):
+    import can
+
+    if not path.exists():
+        raise usage_error(f"{path}: no such file")
+    if not path.is_file():
+        raise usage_error(f"{path}: not a file")
+    try:
+        return can.LogReader(path)
+    except ValueError as exc:  # unknown suffix, or a reader that refuses the header
+        known = ", ".join(sorted(can.io.player.MESSAGE_READERS))
+        if "unknown log format" in str(exc):
+            raise usage_error(f"{path}: unknown log format {''.join(path.suffixes) or '(no suffix)'!r} "
+                              f"(python-can reads: {known}, optionally .gz)") from None
+        raise usage_error(f"{path}: cannot read the log ({exc})") from None
+    except Exception as exc:  # OSError, BLFParseError, ImportError of an optional reader, …
+        raise usage_error(f"{path}: cannot read the log ({_describe(exc)})") from None
+
+
+def _describe(exc: BaseException) -> str:
+    """``struct.error: unpack requires …``: the qualified type (a bare ``error`` says nothing), the text."""
+    kind = type(exc)
+    name = kind.__qualname__ if kind.__module__ == "builtins" else f"{kind.__module__}.{kind.__qualname__}"
+    text = " ".join(str(exc).split())  # one line, whatever the reader put in its message
+    return f"{name}: {text}" if text else name
+
+
+def _size(path: Path) -> int | None:
+    try:
+        return path.stat().st_size or None
+    except OSError:
+        return None
+
+
+def _position_probe(reader):
+    """A callable returning how far the OS has read the log file [bytes] (None if unknown). Buffered
+    readers are ahead of the parser by one buffer at most: plenty for a progress bar. It asks the file
+    descriptor, since ``tell()`` is disabled on a text file during iteration."""
+    f = getattr(reader, "file", None)
+    try:
+        fd = f.fileno()  # a gzip file gives its compressed file's descriptor: still a fraction of st_size
+    except (AttributeError, OSError, ValueError):
+        return lambda: None
+
+    def position() -> int | None:
+        try:
+            return os.lseek(fd, 0, os.SEEK_CUR)
+        except OSError:
+            return None
+
+    return position
+
+
+class ProgressBar:
+    """In-place ``\\r`` bar on ``stream``: percentage of the file read, frames and frames/s; redrawn at most
+    every ``interval`` s. Callable with the frame count (the ``progress`` hook of :func:`replay`)."""
+
+    WIDTH = 30
+
+    def __init__(self, stream: TextIO, position, size: int | None, interval: float = 0.1) -> None:
+        self.stream, self.position, self.size, self.interval = stream, position, size, interval
+        self.start = self.last = time.monotonic()
+        self.drawn = False
+
+    def __call__(self, frames: int) -> None:
+        now = time.monotonic()
+        if now - self.last < self.interval:
+            return
+        self.last = now
+        self._draw(frames, now, None)
+
+    def _draw(self, frames: int, now: float, fraction: float | None) -> None:
+        if fraction is None and self.size:
+            pos = self.position()
+            fraction = None if pos is None else min(pos / self.size, 1.0)
+        rate = frames / max(now - self.start, 1e-9)
+        if fraction is None:
+            head = "[" + " " * self.WIDTH + "]    ?%"
+        else:
+            fill = int(round(fraction * self.WIDTH))
+            head = f"[{'#' * fill}{'.' * (self.WIDTH - fill)}] {fraction * 100:5.1f}%"
+        self.stream.write(f"\r{head}  {frames:,} frames  {rate:,.0f} frames/s ")
+        self.stream.flush()
+        self.drawn = True
+
+    def finish(self, frames: int) -> None:
+        self._draw(frames, time.monotonic(), 1.0)
+        self.stream.write("\n")
+        self.stream.flush()
+
+    def clear(self) -> None:
+        if self.drawn:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+# ---------------------------------------------------------------------------------------------- output
+def write_csv(result, path: str, usage_error: type[Exception]) -> None:
+    """``t,x,y,theta,vx,vy,wz`` header and one row per step (t with µs, the rest with 12 digits)."""
+    import numpy as np
+
+    from amrbridge.replay import COLUMNS
+
+    try:
+        with open(path, "w", encoding="ascii", newline="") as f:
+            np.savetxt(f, result.trajectory(), delimiter=",", header=",".join(COLUMNS), comments="",
+                       fmt=["%.6f"] + ["%.12g"] * (len(COLUMNS) - 1))
+    except OSError as exc:
+        raise usage_error(f"--csv {path}: {exc.strerror or exc}") from None
+
+
+def _pyplot():
+    from amrbridge.cli import UsageError
+
+    try:
+        import matplotlib
+    except ImportError:
+        raise UsageError("--plot needs matplotlib: install amrbridge[plot]") from None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def write_plot(result, path: str, plt, *, title: str, usage_error: type[Exception]) -> None:
+    """The path in the odom frame with equal axes, a start (origin) and an end marker."""
+    import numpy as np
+
+    x = np.concatenate(([0.0], result.x))
+    y = np.concatenate(([0.0], result.y))
+    fig, ax = plt.subplots(figsize=(7, 6), dpi=100)
+    try:
+        ax.plot(x, y, "-", color="tab:blue", lw=1.5, label="odometry")
+        ax.plot(x[0], y[0], "o", color="tab:green", ms=8, label="start")
+        ax.plot(x[-1], y[-1], "s", color="tab:red", ms=8, label=f"end ({x[-1]:.3f}, {y[-1]:.3f})")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_title(f"{title}  ({result.steps} steps, {result.duration:.1f} s)")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best")
+        try:
+            fig.savefig(path, format="png")
+        except OSError as exc:
+            raise usage_error(f"--plot {path}: {exc.strerror or exc}") from None
+    finally:
+        plt.close(fig)
