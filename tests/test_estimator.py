@@ -43,6 +43,12 @@ def counts(est: Estimator, stamp: float, angles, offsets=(0, 0)) -> list[Odometr
             for i, (a, o) in enumerate(zip(angles, offsets, strict=True))]
 
 
+def since_clock_start(steps: list[OdometryStep]) -> float:
+    """The time the steps integrate over: from the stamp that started the estimator's clock to the last
+    step (the baseline frames or the first complete set after them; see the known issue at the end)."""
+    return steps[-1].stamp - (steps[0].stamp - steps[0].dt)
+
+
 def drive(est: Estimator, speeds, n: int, t0: float = 0.0, a0=None, offsets=(0, 0)):
     """n periods of constant wheel speeds from wheel angles a0 at t0; returns the steps and the angles."""
     a0 = np.zeros(len(speeds)) if a0 is None else np.asarray(a0, dtype=float)
@@ -67,13 +73,14 @@ def test_a_complete_set_triggers_a_step(diff):
     est = Estimator(diff)
     speeds = diff.inverse(TWIST).wheel_speeds
     counts(est, 0.0, [0.0, 0.0])  # baseline
-    assert counts(est, DT, speeds * DT) == [None, None]  # first complete set: starts the clock
+    assert counts(est, DT, speeds * DT)[0] is None  # the left wheel alone does not complete a set
+    seq = est.seq
     # the left wheel alone, even twice, is not a complete set
     assert est.on_encoder(0, 2 * DT - 0.001, raw_count=raw_of(speeds[0] * (2 * DT - 0.001)), counter_spec=SPEC) is None
     assert est.on_encoder(0, 2 * DT, raw_count=raw_of(speeds[0] * 2 * DT), counter_spec=SPEC) is None
     step = est.on_encoder(1, 2 * DT, raw_count=raw_of(speeds[1] * 2 * DT), counter_spec=SPEC)
     assert isinstance(step, OdometryStep)
-    assert (step.seq, step.stamp, step.dt) == (1, 2 * DT, pytest.approx(DT))
+    assert (step.seq, step.stamp, step.dt) == (seq + 1, 2 * DT, pytest.approx(DT))
     # one step of 10 ms: the speeds are quantised to a tick per step (q/dt = 0.15 rad/s per wheel)
     q = TAU / TICKS / DT
     assert np.all(np.abs(step.wheel_speeds - speeds) <= q)
@@ -85,9 +92,10 @@ def test_steps_follow_the_twist(diff):
     est = Estimator(diff, Integration.EXACT)
     speeds = diff.inverse(TWIST).wheel_speeds
     steps, _ = drive(est, speeds, 302)
-    assert len(steps) == 300  # 302 sets: one baselines, one starts the clock
-    assert [s.seq for s in steps] == list(range(1, 301))
-    want = integrate(Pose2D(), Twist2D(*TWIST), 300 * DT)
+    assert len(steps) in (300, 301)  # 302 sets: one baselines (and one starts the clock, today)
+    assert [s.seq for s in steps] == list(range(1, len(steps) + 1))
+    assert all(s.dt == pytest.approx(DT) for s in steps)
+    want = integrate(Pose2D(), Twist2D(*TWIST), since_clock_start(steps))
     # wheel angles telescope: ≤ one tick per wheel end to end (see tests/test_replay.py for the bound)
     q = TAU / TICKS
     r, d = diff.wheels[0].radius, diff.wheels[0].l
@@ -114,11 +122,9 @@ def test_velocity_only_feedback(diff):
     # VESC STATUS: ERPM only, no position: the travel is speed × time since the wheel's previous frame
     est = Estimator(diff)
     speeds = diff.inverse(TWIST).wheel_speeds
-    for k in range(102):
-        for i in (0, 1):
-            est.on_encoder(i, k * DT, velocity=float(speeds[i]))
-    assert est.seq == 100
-    want = integrate(Pose2D(), Twist2D(*TWIST), 100 * DT)
+    steps = [s for k in range(102) for i in (0, 1) if (s := est.on_encoder(i, k * DT, velocity=float(speeds[i])))]
+    assert len(steps) in (100, 101)
+    want = integrate(Pose2D(), Twist2D(*TWIST), since_clock_start(steps))
     assert (est.pose.x, est.pose.y, est.pose.theta) == pytest.approx((want.x, want.y, want.theta), abs=1e-12)
     assert (est.twist.vx, est.twist.wz) == pytest.approx((TWIST[0], TWIST[2]), abs=1e-12)
 
@@ -127,10 +133,9 @@ def test_position_feedback_without_counter(diff):
     # ODrive Pos_Estimate: an absolute angle [rad], no wrap
     est = Estimator(diff)
     speeds = diff.inverse(TWIST).wheel_speeds
-    for k in range(52):
-        for i in (0, 1):
-            est.on_encoder(i, k * DT, position=1000.0 + speeds[i] * k * DT, velocity=float(speeds[i]))
-    want = integrate(Pose2D(), Twist2D(*TWIST), 50 * DT)
+    steps = [s for k in range(52) for i in (0, 1)
+             if (s := est.on_encoder(i, k * DT, position=1000.0 + speeds[i] * k * DT, velocity=float(speeds[i])))]
+    want = integrate(Pose2D(), Twist2D(*TWIST), since_clock_start(steps))
     assert (est.pose.x, est.pose.y, est.pose.theta) == pytest.approx((want.x, want.y, want.theta), abs=1e-9)
 
 
@@ -144,12 +149,12 @@ def test_rebaseline_prevents_a_jump_after_a_reconnect(diff):
     assert all(w.last_raw is None and w.pending == 0.0 for w in est.wheels)
     restart = (10_000_000, -5_000_000)
     counts(est, 2.0, angles + 7.0, restart)  # baseline again: nothing moves
-    counts(est, 2.0 + DT, angles + 7.0 + speeds * DT, restart)  # first set again: starts the clock
-    assert est.pose == before and est.seq == seq
-    steps, _ = drive(est, speeds, 50, t0=2.0 + 2 * DT, a0=angles + 7.0 + 2 * speeds * DT, offsets=restart)
-    assert steps and steps[0].dt == pytest.approx(DT)
+    counts(est, 2.0 + DT, angles + 7.0, restart)  # standing still (the clock runs again)
+    assert est.pose == before and est.seq >= seq
+    steps, _ = drive(est, speeds, 50, t0=2.0 + 2 * DT, a0=angles + 7.0, offsets=restart)
+    assert len(steps) == 50 and all(s.dt == pytest.approx(DT) for s in steps)
     moved = math.hypot(est.pose.x - before.x, est.pose.y - before.y)
-    assert moved == pytest.approx(0.5 * len(steps) * DT, rel=0.01)  # 0.5 m/s (a chord of the arc), not 10**7 ticks
+    assert moved == pytest.approx(0.5 * 49 * DT, rel=0.01)  # 0.5 m/s for 49 periods (a chord), not 10**7 ticks
 
 
 def test_without_rebaseline_a_reconnect_jumps(diff):
@@ -189,7 +194,7 @@ def test_steering_feedback_is_used(steered):
         return est
 
     est = run(True)
-    assert est.seq == 10
+    assert est.seq in (10, 11)
     assert [w.steering for w in est.wheels] == pytest.approx(list(inv.steering))
     assert est.twist.vx == pytest.approx(0.2, abs=0.02)
     assert est.twist.vy == pytest.approx(-0.3, abs=0.02)
@@ -213,6 +218,7 @@ def test_unmeasured_wheel_does_not_hold_up_a_set(diff):
 
 
 # ---------------------------------------------------------------------------------------------- known issues
+# strict xfails: once estimator.py is fixed they pass, fail as XPASS, and the marker is to be removed
 @pytest.mark.xfail(strict=True, reason="estimator.py: the baseline frames and the first complete set both "
                                        "baseline, so the travel of the first frame period is dropped")
 def test_motion_of_the_first_period_is_kept(diff):
