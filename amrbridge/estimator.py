@@ -39,6 +39,7 @@ class WheelState:
     status: int = 0
     pending: float = 0.0  # travel since the last odometry step
     fresh: bool = False  # reported since the last odometry step
+    baselined: bool = False  # has a first position (or velocity) sample
     frames: int = 0
 
 
@@ -77,6 +78,11 @@ class Estimator:
         self.weights: np.ndarray | None = None  # per-wheel weights (a flagged wheel can be down-weighted)
         self._last_step_stamp: float | None = None
         self._set_stamp = -math.inf
+        self._baselined = 0
+        self._baseline_stamp = -math.inf
+        self._steer_slot = [-1] * model.n_wheels  # wheel index → position in the steering array
+        for k, i in enumerate(self._steer):
+            self._steer_slot[i] = k
         self.last: OdometryStep | None = None
 
     @property
@@ -92,26 +98,39 @@ class Estimator:
         w = self.wheels[wheel]
         w.status = status
         w.frames += 1
+        previous_velocity = w.velocity
+        if velocity is not None:
+            w.velocity = velocity
+        counted = raw_count is not None and counter_spec is not None
+        if not counted and position is None and (w.last_raw is not None or w.last_position is not None):
+            return None  # velocity-only frame of a wheel whose position comes in another frame (VESC STATUS)
         delta = None
-        if raw_count is not None and counter_spec is not None:
-            if w.last_raw is not None:
+        if counted:
+            first = w.last_raw is None
+            if not first:
                 delta = counter_spec.delta_rad(w.last_raw, raw_count)
             w.last_raw = raw_count
         elif position is not None:
-            if w.last_position is not None:
+            first = w.last_position is None
+            if not first:
                 delta = position - w.last_position
             w.last_position = position
-        if velocity is not None:
-            w.velocity = velocity
-        if delta is None and w.last_stamp is not None and (raw_count is None and position is None):
-            delta = w.velocity * (stamp - w.last_stamp)  # velocity-only feedback
-        first = w.last_stamp is None
+        else:  # velocity-only feedback: trapezoid over the frame interval
+            first = w.last_stamp is None
+            if not first:
+                delta = 0.5 * (previous_velocity + w.velocity) * (stamp - w.last_stamp)
         w.last_stamp = stamp
-        if delta is not None:
-            w.position += delta
-            w.pending += delta
         if first:
+            if self._is_measured[wheel] and not w.baselined:
+                # the clock starts when every measured wheel has its baseline: no motion is lost
+                w.baselined = True
+                self._baselined += 1
+                self._baseline_stamp = max(self._baseline_stamp, stamp)
+                if self._baselined == len(self._measured):
+                    self._last_step_stamp = self._baseline_stamp
             return None
+        w.position += delta
+        w.pending += delta
         if self._is_measured[wheel] and not w.fresh:
             w.fresh = True
             self._missing -= 1
@@ -126,8 +145,9 @@ class Estimator:
         w = self.wheels[wheel]
         w.steering = heading
         w.steering_stamp = stamp
-        if wheel in self._steer:
-            self._steering[self._steer.index(wheel)] = heading
+        k = self._steer_slot[wheel]
+        if k >= 0:
+            self._steering[k] = heading
 
     def rebaseline(self) -> None:
         """After a reconnect: forget counters and pending travel so odometry resumes without a jump."""
@@ -137,9 +157,12 @@ class Estimator:
             w.last_stamp = None
             w.pending = 0.0
             w.fresh = False
+            w.baselined = False
         self._missing = len(self._measured)
         self._last_step_stamp = None
         self._set_stamp = -math.inf
+        self._baselined = 0
+        self._baseline_stamp = -math.inf
 
     # ------------------------------------------------------------------ step
     def _step(self) -> OdometryStep | None:
@@ -147,7 +170,7 @@ class Estimator:
         for i in self._measured:
             self.wheels[i].fresh = False
         self._missing = len(self._measured)
-        if self._last_step_stamp is None:  # the first complete set only starts the clock
+        if self._last_step_stamp is None:  # no clock yet (cannot happen after all baselines): start it
             self._last_step_stamp = stamp
             for w in self.wheels:
                 w.pending = 0.0

@@ -219,8 +219,6 @@ def test_unmeasured_wheel_does_not_hold_up_a_set(diff):
 
 # ---------------------------------------------------------------------------------------------- known issues
 # strict xfails: once estimator.py is fixed they pass, fail as XPASS, and the marker is to be removed
-@pytest.mark.xfail(strict=True, reason="estimator.py: the baseline frames and the first complete set both "
-                                       "baseline, so the travel of the first frame period is dropped")
 def test_motion_of_the_first_period_is_kept(diff):
     est = Estimator(diff)
     speeds = diff.inverse(TWIST).wheel_speeds
@@ -229,8 +227,6 @@ def test_motion_of_the_first_period_is_kept(diff):
     assert est.pose.theta == pytest.approx(want.theta, abs=TAU / TICKS)
 
 
-@pytest.mark.xfail(strict=True, reason="estimator.py: a velocity-only frame of a wheel that also sends its "
-                                       "position (VESC STATUS next to STATUS_5) adds the same travel again")
 def test_velocity_frames_of_a_position_tracked_wheel_add_nothing(diff):
     est = Estimator(diff)
     speeds = diff.inverse(TWIST).wheel_speeds

@@ -134,6 +134,7 @@ class DriveModel:
     _fixed_pinv: np.ndarray | None = field(init=False, repr=False)
     _fixed_a: np.ndarray | None = field(init=False, repr=False)
     _fixed_rows: tuple[tuple[int, int], ...] = field(init=False, repr=False)
+    _fixed_rank: int = field(init=False, repr=False)
     _constraint: np.ndarray = field(init=False, repr=False)
     _projector: np.ndarray = field(init=False, repr=False)
 
@@ -170,11 +171,13 @@ class DriveModel:
             set_(self, "_fixed_a", None)
             set_(self, "_fixed_pinv", None)
             set_(self, "_fixed_rows", ())
+            set_(self, "_fixed_rank", 0)
         else:
             a, owners = self._stack(np.zeros(0))
             set_(self, "_fixed_a", a)
             set_(self, "_fixed_pinv", np.linalg.pinv(a, rcond=1e-9))
             set_(self, "_fixed_rows", owners)
+            set_(self, "_fixed_rank", _rank(a))
 
     # ------------------------------------------------------------------ structure
 
@@ -277,8 +280,9 @@ class DriveModel:
             per_wheel[i] += r * r
         # the residual of the weighted problem (a wheel weighted 0 does not count); per wheel: unweighted
         res_w = res if sw is None else res * sw
+        rank = self._fixed_rank if pinv is not None else _rank(aw)  # the SVD is most of forward()'s cost
         return ForwardResult(twist=twist, residual=float(np.sqrt(res_w @ res_w)),
-                             wheel_residuals=np.sqrt(per_wheel), rank=_rank(aw))
+                             wheel_residuals=np.sqrt(per_wheel), rank=rank)
 
     # ------------------------------------------------------------------ inverse
 
