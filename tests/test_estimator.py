@@ -218,7 +218,6 @@ def test_unmeasured_wheel_does_not_hold_up_a_set(diff):
 
 
 # ---------------------------------------------------------------------------------------------- known issues
-# strict xfails: once estimator.py is fixed they pass, fail as XPASS, and the marker is to be removed
 def test_motion_of_the_first_period_is_kept(diff):
     est = Estimator(diff)
     speeds = diff.inverse(TWIST).wheel_speeds
