@@ -217,7 +217,7 @@ def test_unmeasured_wheel_does_not_hold_up_a_set(diff):
     assert [s for s in counts(est, 2 * DT, [0.2, 0.2]) if s]
 
 
-# ---------------------------------------------------------------------------------------------- known issues
+# ---------------------------------------------------------------------------------------------- regressions
 def test_motion_of_the_first_period_is_kept(diff):
     est = Estimator(diff)
     speeds = diff.inverse(TWIST).wheel_speeds
