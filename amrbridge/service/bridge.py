@@ -129,6 +129,7 @@ class Bridge:
             self.firmware = Firmware(cfg)
             await self.firmware.__aenter__()
         self._open_bus()
+        self._last_rx[:] = self._last_hb[:] = time.monotonic()  # timeouts count from start-up
         init_logging()
         self._session = await asyncio.to_thread(open_session, cfg.zenoh)
         self._zio = ZenohEndpoints(self._session, cfg.key_prefix)
@@ -154,11 +155,13 @@ class Bridge:
     async def run(self) -> None:
         """Serve until :meth:`stop`. Re-raises if a supervised task died."""
         stop = asyncio.ensure_future(self._stop.wait())
+        pending = {stop, *self._tasks}
         try:
-            done, _ = await asyncio.wait([stop, *self._tasks], return_when=asyncio.FIRST_COMPLETED)
-            for t in done:
-                if t is not stop and not t.cancelled() and t.exception() is not None:
-                    raise t.exception()  # type: ignore[misc]
+            while stop in pending:
+                done, pending = await asyncio.wait(pending, return_when=asyncio.FIRST_COMPLETED)
+                for t in done:  # a task that returns (e.g. no watchdog configured) is fine; one that dies is not
+                    if t is not stop and not t.cancelled() and t.exception() is not None:
+                        raise t.exception()  # type: ignore[misc]
         finally:
             stop.cancel()
 
@@ -182,6 +185,7 @@ class Bridge:
             self._send_zero()
             await asyncio.sleep(min(0.05, 1.0 / self.config.control.control_rate))
             self._send_zero()
+            self._enable(False)
         self.state = State.STOPPED
         self.notifier.stopping()
         if self._zio is not None:
@@ -234,7 +238,7 @@ class Bridge:
     def _on_step(self, step: OdometryStep) -> None:
         self.counters.poses += 1
         if self.state is State.STARTING:
-            self.state = State.RUNNING
+            self._set_running()
             if self._steer_idx:  # start the flip rule from where the wheels really point
                 self.gate.headings = np.array([self.estimator.wheels[i].steering for i in self._steer_idx])
         self._slip_checks(step)
@@ -346,7 +350,10 @@ class Bridge:
             self._estop = False
             self._cmd = None  # a command from before the e-stop must not resume motion
             if self.state is State.ESTOP:
-                self.state = State.RUNNING if self.estimator.seq else State.STARTING
+                if self.estimator.seq:
+                    self._set_running()
+                else:
+                    self.state = State.STARTING
             return
         if not self._estop:
             log.warning("e-stop engaged")
@@ -378,6 +385,20 @@ class Bridge:
             frames.extend(protocol.encode_estop())
         for i in range(self.model.n_wheels):
             frames.extend(protocol.encode_setpoint(i, 0.0, None, counter=self._next_counter(i)))
+        self._send(frames)
+
+    def _set_running(self) -> None:
+        """Enter RUNNING: (re-)enable the drives (ODrive closed-loop control, amr_drive velocity mode)."""
+        self.state = State.RUNNING
+        self._enable(True)
+
+    def _enable(self, on: bool) -> None:
+        protocol = self.protocol
+        if protocol is None:
+            return
+        frames: list[can.Message] = []
+        for i in range(self.model.n_wheels):
+            frames.extend(protocol.encode_enable(i, on, counter=self._next_counter(i)))
         self._send(frames)
 
     def _send_setpoints(self, speeds: np.ndarray, steering: np.ndarray) -> None:
@@ -419,19 +440,19 @@ class Bridge:
         for i in self._measured:
             name = self.model.wheels[i].name
             key = f"feedback:{name}"
-            if self.estimator.seq and now - self._last_rx[i] > ctl.feedback_timeout:
+            if now - self._last_rx[i] > ctl.feedback_timeout:
                 self._fault(key, f"feedback timeout: no encoder frame from wheel '{name}' for "
                                  f"{now - self._last_rx[i]:.2f} s")
             else:
                 self.fault_reasons.pop(key, None)
             if self._hb_expected[i]:
                 key = f"heartbeat:{name}"
-                if self.estimator.seq and now - self._last_hb[i] > ctl.heartbeat_timeout:
+                if now - self._last_hb[i] > ctl.heartbeat_timeout:
                     self._fault(key, f"heartbeat lost: drive of wheel '{name}'")
                 else:
                     self.fault_reasons.pop(key, None)
         if not self.fault_reasons and self.state is State.FAULT:
-            self.state = State.RUNNING
+            self._set_running()
 
     # ------------------------------------------------------------------ tasks
     async def _control_loop(self) -> None:
