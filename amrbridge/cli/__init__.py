@@ -13,6 +13,8 @@ from amrbridge.errors import AmrBridgeError
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("run_cmd", "run the bridge service (embedded default with the simulator without --config)"),
     "kinematics": ("kinematics_cmd", "drive analysis, forward/inverse kinematics, integration (JSON)"),
+    "pose": ("pose_cmd", "live table of a robot's pose, twist, wheels and state over Zenoh"),
+    "cmd": ("cmd_cmd", "publish velocity commands for a while, then zero"),
     "frames": ("frames_cmd", "dry run of the command path: setpoint frames in candump format"),
     "replay": ("replay_cmd", "odometry from a recorded CAN log (candump .log, .asc, .blf)"),
 }
