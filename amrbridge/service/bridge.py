@@ -191,6 +191,7 @@ class Bridge:
         if self._zio is not None:
             self._zio.close()
             self._zio = None
+            await asyncio.sleep(0.1)  # let Zenoh flush the undeclarations: peers see the token go
         if self._session is not None:
             session, self._session = self._session, None
             with contextlib.suppress(Exception):  # a stuck close must not keep the daemon alive

@@ -1,0 +1,32 @@
+"""Test helpers: free loopback ports, unique virtual-bus channels, robot configs rewritten for a test."""
+
+from __future__ import annotations
+
+import dataclasses
+import socket
+import uuid
+from pathlib import Path
+
+from amrbridge.config import Config, load_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_config(path: str | Path | None = None, *, port: int | None = None, channel: str | None = None,
+                **control: float) -> Config:
+    """A robot config on its own virtual channel and its own loopback Zenoh port."""
+    cfg = load_config(path)
+    can = dataclasses.replace(cfg.can, interface="virtual", channel=channel or f"t-{uuid.uuid4().hex[:10]}")
+    zen = dataclasses.replace(cfg.zenoh, mode="peer", listen=(f"tcp/127.0.0.1:{port or free_port()}",),
+                              connect=())
+    ctl = dataclasses.replace(cfg.control, **control) if control else cfg.control
+    return dataclasses.replace(cfg, can=can, zenoh=zen, control=ctl)
+
+
+test_config.__test__ = False  # a helper, not a test
