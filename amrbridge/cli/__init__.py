@@ -15,6 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "kinematics": ("kinematics_cmd", "drive analysis, forward/inverse kinematics, integration (JSON)"),
     "pose": ("pose_cmd", "live table of a robot's pose, twist, wheels and state over Zenoh"),
     "cmd": ("cmd_cmd", "publish velocity commands for a while, then zero"),
+    "sim": ("sim_cmd", "the drive firmware simulator on a CAN bus"),
     "frames": ("frames_cmd", "dry run of the command path: setpoint frames in candump format"),
     "replay": ("replay_cmd", "odometry from a recorded CAN log (candump .log, .asc, .blf)"),
 }
