@@ -194,3 +194,17 @@ def test_tracking_check_needs_the_error_to_last_the_window():
     flags = tc.update(0.6, cmd, meas)
     assert [f.wheel for f in flags] == ["right"] and "stall" in flags[0].detail
     assert tc.update(0.7, cmd, np.array([5.0, 4.5])) == []  # recovered within tolerance
+
+
+def test_tracking_check_allows_a_healthy_spin_up():
+    # command step 0 → 20 rad/s; the wheel follows at 20 rad/s² (1 s to reach it): not slip
+    tc = TrackingCheck(("w",), tolerance=1.0, window=0.3, acceleration=20.0)
+    flags = []
+    for k in range(150):
+        t = k * 0.01
+        flags += tc.update(t, np.array([20.0]), np.array([min(20.0, 20.0 * t)]))
+    assert flags == []
+    # the same wheel stuck at 0 is flagged
+    tc.reset()
+    flags = [f for k in range(150) for f in tc.update(k * 0.01, np.array([20.0]), np.array([0.0]))]
+    assert flags and flags[0].wheel == "w"

@@ -11,6 +11,7 @@ from amrbridge.errors import AmrBridgeError
 
 #: subcommand → (module under amrbridge.cli, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("demo_cmd", "drive a square and a figure eight on the embedded default, compare with truth"),
     "run": ("run_cmd", "run the bridge service (embedded default with the simulator without --config)"),
     "kinematics": ("kinematics_cmd", "drive analysis, forward/inverse kinematics, integration (JSON)"),
     "pose": ("pose_cmd", "live table of a robot's pose, twist, wheels and state over Zenoh"),

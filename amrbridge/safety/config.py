@@ -77,6 +77,8 @@ class ResidualSettings:
 class TrackingSettings:
     tolerance: float = spec(2.0, unit="rad/s", doc="measured vs commanded wheel speed", rule="gt0")
     window: float = spec(0.5, unit="s", doc="how long the error must last", rule="gt0")
+    acceleration: float = spec(20.0, unit="rad/s^2", doc="how fast a healthy wheel follows a command step",
+                               rule="gt0")
     action: Action = spec(Action.STOP, doc="warn | limit | stop while flagged")
 
 

@@ -12,6 +12,7 @@ setpoint for longer than ``window`` is slipping (spinning above) or stalled/lock
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,30 +64,51 @@ def residual_check(model: DriveModel, speeds: np.ndarray, steering: np.ndarray |
 
 
 class TrackingCheck:
-    """Check 4: per wheel, how long |measured − commanded| > tolerance has lasted."""
+    """Check 4: per wheel, how long |measured − expected| > tolerance has lasted.
 
-    def __init__(self, names: tuple[str, ...], tolerance: float, window: float) -> None:
+    ``expected`` follows the commanded speed at most at ``acceleration`` [rad/s²] (what a healthy drive
+    does), so a step in the command is not mistaken for slip while the wheel spins up.
+    """
+
+    def __init__(self, names: tuple[str, ...], tolerance: float, window: float,
+                 acceleration: float = math.inf) -> None:
         self.names = names
         self.tolerance = tolerance
         self.window = window
-        self._since = [None] * len(names)
+        self.acceleration = acceleration
+        self._since: list[float | None] = [None] * len(names)
+        self._expected = np.zeros(len(names))
+        self._last: float | None = None
 
     def update(self, now: float, commanded: np.ndarray, measured: np.ndarray) -> list[SlipFlag]:
+        commanded = np.asarray(commanded, dtype=float)
+        if self._last is None:  # start from where the wheels are
+            self._expected = np.asarray(measured, dtype=float).copy()
+            dt = 0.0
+        else:
+            dt = max(0.0, now - self._last)
+        self._last = now
+        step = self.acceleration * dt if math.isfinite(self.acceleration) else math.inf
+        self._expected += np.clip(commanded - self._expected, -step, step)
         flags = []
         for i, name in enumerate(self.names):
-            err = float(measured[i] - commanded[i])
+            expected = float(self._expected[i])
+            err = float(measured[i]) - expected
             if abs(err) <= self.tolerance:
                 self._since[i] = None
                 continue
             if self._since[i] is None:
                 self._since[i] = now
-            if now - self._since[i] >= self.window:
-                kind = "spinning faster than commanded (slip)" if abs(measured[i]) > abs(commanded[i]) \
+            since = self._since[i]
+            if now - since >= self.window:
+                kind = "spinning faster than commanded (slip)" if abs(measured[i]) > abs(expected) \
                     else "slower than commanded (stall or locked)"
                 flags.append(SlipFlag("tracking", name, err,
-                                      f"wheel '{name}' {kind}: {measured[i]:.2f} vs {commanded[i]:.2f} rad/s "
-                                      f"for {now - self._since[i]:.2f} s"))
+                                      f"wheel '{name}' {kind}: {measured[i]:.2f} vs {expected:.2f} rad/s "
+                                      f"for {now - since:.2f} s"))
         return flags
 
     def reset(self) -> None:
         self._since = [None] * len(self.names)
+        self._expected[:] = 0.0
+        self._last = None

@@ -81,7 +81,7 @@ class Bridge:
         self.gate = CommandGate(self.model, config.limits, config.safety)
         self._redundant = redundancy(self.model) > 0
         self._tracking = TrackingCheck(self.model.wheel_names, config.safety.tracking.tolerance,
-                                       config.safety.tracking.window)
+                                       config.safety.tracking.window, config.safety.tracking.acceleration)
         self.flags: dict[str, SlipFlag] = {}  # slip checks flagged right now, by check name
         self._commanded = np.zeros(n)  # wheel speeds last sent [rad/s]
         self._last_notes: tuple[str, ...] = ()
