@@ -262,7 +262,9 @@ class Bridge:
         flag = None
         if self._redundant:
             steering = self.estimator.steering if self._steer_idx else None
-            flag = residual_check(self.model, step.wheel_speeds, steering, step.residual, sc.residual.threshold)
+            # unweighted: a wheel the odometry already ignores must keep being seen by the check
+            raw = float(np.sqrt(step.wheel_residuals @ step.wheel_residuals))
+            flag = residual_check(self.model, step.wheel_speeds, steering, raw, sc.residual.threshold)
         self._set_flag("residual", flag)
         if sc.residual.downweight:
             w = None
