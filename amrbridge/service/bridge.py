@@ -50,13 +50,14 @@ class Bridge:
     same bus channel (the embedded default)."""
 
     def __init__(self, config: Config, *, simulate: bool = False, notifier: Notifier | None = None,
-                 status_line: Callable[[str], None] | None = None) -> None:
+                 status_line: Callable[[str], None] | None = None, protocol: Protocol | None = None) -> None:
         self.config = config
         self.simulate = simulate
         self.notifier = notifier or Notifier()
         self.status_line = status_line
         self.model = config.drive.model
-        self.protocol: Protocol | None = None
+        # every frame the bridge uses is resolved now: a missing message or signal fails construction
+        self.protocol: Protocol = protocol if protocol is not None else compile_protocol(config.protocol)
         self.estimator = Estimator(self.model, config.drive.odometry.integration)
         self.counters = Counters()
         self.state = State.STOPPED
@@ -93,7 +94,8 @@ class Bridge:
         self._control_beat = time.monotonic()
         self._pose_pub_step: OdometryStep | None = None
         self._odom_encoder = messages.OdometryEncoder(config.control.frame_id, config.control.child_frame_id)
-        self._checker: Any = None
+        self._checker = self.protocol.new_counter_checker()
+        self._cmd_slot: LatestSlot | None = None
         self._bus_ok = False
 
     # ------------------------------------------------------------------ lifecycle
@@ -118,15 +120,13 @@ class Bridge:
 
         loop = asyncio.get_running_loop()
         cfg = self.config
-        self.protocol = compile_protocol(cfg.protocol)
-        self._checker = self.protocol.new_counter_checker()
         for rx in self.protocol.rx_messages:
             if rx.kind is FeedbackKind.HEARTBEAT:
                 self._hb_expected[rx.wheel] = True
         if self.simulate:
             from amrbridge.sim.firmware import Firmware
 
-            self.firmware = Firmware(cfg)
+            self.firmware = Firmware(cfg, protocol=self.protocol)
             await self.firmware.__aenter__()
         self._open_bus()
         self._last_rx[:] = self._last_hb[:] = time.monotonic()  # timeouts count from start-up
@@ -322,7 +322,8 @@ class Bridge:
     # ------------------------------------------------------------------ Zenoh input (on the loop)
     def _on_cmd_sample(self, item: tuple[bytes, str, bool, float]) -> None:
         payload, encoding, _delete, t = item
-        self.counters.stale_commands = self._cmd_slot.replaced
+        if self._cmd_slot is not None:
+            self.counters.stale_commands = self._cmd_slot.replaced
         caps = self.config.safety.commands
         try:
             cmd = messages.decode_cmd_vel(payload, encoding, max_bytes=caps.max_payload)
