@@ -87,6 +87,8 @@ class SimSection:
     max_steering_rate: float = spec(4.0, unit="rad/s", doc="steering rate limit", rule="gt0")
     feedback_period: float | None = spec(None, unit="s", doc="null = the DBC's cycle time", rule="gt0")
     heartbeat_period: float = spec(0.1, unit="s", doc="drive heartbeat period", rule="gt0")
+    watchdog: float | None = spec(None, unit="s", doc="setpoint timeout of the drives; null = the profile's "
+                                                     "(amr_drive: 5 setpoint cycles, ODrive/VESC 0.1 s)", rule="gt0")
     slip_wheel: str | None = spec(None, doc="fault: this wheel slips (its ground speed = slip_scale × own)")
     slip_scale: float = spec(0.5, doc="fault: ground/own speed ratio of the slipping wheel; 0 = spinning in "
                                       "place", rule="ge0")

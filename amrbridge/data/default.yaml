@@ -18,3 +18,6 @@ zenoh:
   listen: [tcp/127.0.0.1:7447]
   connect: []
 control: {control_rate: 50, cmd_vel_timeout: 0.5}
+# The simulated drives stop when setpoints are missing for 0.2 s (real amr_drive firmware: 50 ms); the
+# in-process simulator shares the bridge's event loop, which a busy machine can stall for longer than 50 ms.
+sim: {watchdog: 0.2}

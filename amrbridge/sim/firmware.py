@@ -134,6 +134,7 @@ class Firmware:
         if len(proto.wheels) != model.n_wheels:
             raise ConfigError(f"the protocol maps {len(proto.wheels)} wheels, the drive has {model.n_wheels}",
                               path="protocol.wheels")
+        watchdog = sim.watchdog if watchdog is None else watchdog
         if watchdog is not None and not (0 < watchdog < math.inf):
             raise ConfigError(f"expected a finite number > 0 s, got {watchdog!r}", path="sim.watchdog")
         self.plant = Plant(model, _plant_params(proto, sim, watchdog, require_enable), _faults(sim, model),

@@ -165,7 +165,8 @@ def test_bridge_and_simulator_processes_and_zero_setpoints_on_sigterm(tmp_path, 
     yaml_path = robot_yaml(tmp_path, port)
     setpoints = candump("101:7FF", "102:7FF")
     before = can_receivers()
-    sim = start(["sim", "--config", str(yaml_path)])
+    # a generous drive watchdog: the emulated VM stalls for tens of ms at times, longer than amr_drive's 50 ms
+    sim = start(["sim", "--config", str(yaml_path), "--watchdog", "0.5"])
     bridge = None
     client = None
     try:
@@ -176,11 +177,14 @@ def test_bridge_and_simulator_processes_and_zero_setpoints_on_sigterm(tmp_path, 
         client = open_client(port, SLOW)
         wait_until(lambda: bool(client.poses), SLOW, "the first pose", bridge)
         x0 = client.poses[-1]["x"]
-        end = time.monotonic() + 1.5
-        while time.monotonic() < end:
+        end = time.monotonic() + SLOW
+        while client.poses[-1]["x"] - x0 < 0.3:  # drive 0.3 m forward, however slow the VM is
+            if time.monotonic() > end or bridge.poll() is not None:
+                pytest.fail(f"the robot did not move 0.3 m: {client.poses[-1]}")
             client.pub.put(json.dumps({"vx": 0.3, "vy": 0.0, "wz": 0.0}))
             time.sleep(0.05)
         moved = client.poses[-1]["x"] - x0
+        assert abs(client.poses[-1]["y"]) < 0.01 and abs(client.poses[-1]["theta"]) < 0.01  # straight ahead
         driving = [proto.decode_setpoint(can.Message(arbitration_id=f.arbitration_id, data=f.data,
                                                      is_extended_id=False)) for f in setpoints.frames]
         assert any(abs(s - 3.0) < 1e-6 for _, s, _ in driving)  # 0.3 m/s / 0.1 m = 3 rad/s, both wheels
@@ -203,4 +207,4 @@ def test_bridge_and_simulator_processes_and_zero_setpoints_on_sigterm(tmp_path, 
         if bridge is not None:
             stop(bridge)
         stop(sim)
-    assert 0.25 < moved < 0.55  # 0.3 m/s for 1.5 s, minus start-up of the first command
+    assert 0.3 <= moved < 0.4
