@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import socket
 import threading
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -28,6 +29,8 @@ log = logging.getLogger(__name__)
 
 #: Upper bound on frames handed over in one batch, so one wake-up cannot starve the loop.
 MAX_BATCH = 1024
+#: SocketCAN receive buffer [bytes] (the kernel doubles it, capped by net.core.rmem_max).
+RCVBUF = 1 << 20
 
 
 def open_bus(interface: str, channel: str, *, fd: bool = False, bitrate: int | None = None,
@@ -47,9 +50,15 @@ def open_bus(interface: str, channel: str, *, fd: bool = False, bitrate: int | N
     if can_filters is not None:
         kwargs["can_filters"] = list(can_filters)
     try:
-        return can.Bus(**kwargs)
+        bus = can.Bus(**kwargs)
     except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
         raise LinkError(f"cannot open CAN bus {interface}:{channel}: {exc}") from exc
+    sock = getattr(bus, "socket", None)
+    if interface == "socketcan" and sock is not None:
+        # room for ~RCVBUF/skb frames while the loop is busy: a full 1 Mbit/s bus is ~8 k frames/s
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF)
+    return bus
 
 
 def open_bus_from_section(section: Any, can_filters: Sequence[dict[str, Any]] | None = None) -> can.BusABC:

@@ -1,0 +1,68 @@
+"""The bridge's bus layer on a real SocketCAN socket: the fd read path, kernel filters from the protocol."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+
+import can
+import pytest
+
+from amrbridge.can.bus import FrameReader, open_bus
+from amrbridge.can.protocol import compile_protocol
+from amrbridge.config import load_config
+from tests.helpers import ROOT
+
+pytestmark = pytest.mark.vcan
+
+
+async def test_fd_reader_keeps_every_frame_at_full_bus_rate(vcan_channel):
+    rx = open_bus("socketcan", vcan_channel)
+    tx = can.Bus(interface="socketcan", channel=vcan_channel)
+    got: list[int] = []
+    done = asyncio.Event()
+    n = 4000
+    reader = FrameReader(rx, lambda batch: (got.extend(int.from_bytes(m.data, "little") for m in batch),
+                                            len(got) >= n and done.set()))
+    reader.start()
+    assert reader.mode == "fd"  # SocketCAN: loop.add_reader on the socket, no thread
+
+    def send() -> None:  # paced at a full 1 Mbit/s bus: ~8 k frames/s, in bursts of 80 every 10 ms
+        for k in range(0, n, 80):
+            for i in range(k, min(n, k + 80)):
+                tx.send(can.Message(arbitration_id=0x201, data=i.to_bytes(4, "little"), is_extended_id=False))
+            time.sleep(0.01)
+
+    t = threading.Thread(target=send)
+    try:
+        t.start()
+        await asyncio.wait_for(done.wait(), 120)
+    finally:
+        t.join(60)
+        reader.stop()
+        rx.shutdown()
+        tx.shutdown()
+    assert got == list(range(n))  # none dropped, none reordered
+
+
+def test_kernel_filters_pass_exactly_the_consumed_ids(vcan_channel):
+    proto = compile_protocol(load_config(ROOT / "config" / "differential_vcan.yaml").protocol)
+    rx = open_bus("socketcan", vcan_channel, can_filters=proto.can_filters())
+    tx = can.Bus(interface="socketcan", channel=vcan_channel)
+    try:
+        consumed = {c.arbitration_id for c in proto.rx_ids}
+        for arb in (0x101, 0x300, 0x201, 0x7FF, 0x202, 0x701):
+            tx.send(can.Message(arbitration_id=arb, data=b"\x00" * 8, is_extended_id=False))
+        tx.send(can.Message(arbitration_id=0x201, data=b"\x00" * 8, is_extended_id=True))  # same number, 29-bit
+        seen = []
+        end = time.monotonic() + 10
+        while time.monotonic() < end:
+            m = rx.recv(0.5)
+            if m is None:
+                break
+            seen.append((m.arbitration_id, m.is_extended_id))
+    finally:
+        rx.shutdown()
+        tx.shutdown()
+    assert seen == [(a, False) for a in (0x201, 0x202, 0x701) if a in consumed]
