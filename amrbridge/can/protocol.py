@@ -38,6 +38,7 @@ from amrbridge.can import profiles as P
 from amrbridge.can.fastdecode import Decoder, RangeViolation, compile_decoder, make_crc8_sae_j1850
 from amrbridge.can.profiles import ProtocolSpec, WheelLink
 from amrbridge.errors import ConfigError, ProtocolError
+from amrbridge.odometry import wrap_delta
 
 __all__ = [
     "EXT_FLAG",
@@ -141,9 +142,8 @@ class CounterSpec:
     direction: int
 
     def delta(self, previous: int, current: int) -> int:
-        """Ticks from ``previous`` to ``current`` raw count across a wrap (|result| < 2**(bits-1))."""
-        d = (current - previous) & ((1 << self.bits) - 1)
-        return d - (1 << self.bits) if d >= 1 << (self.bits - 1) else d
+        """Ticks from ``previous`` to ``current`` raw count across a wrap (|result| ≤ 2**(bits-1))."""
+        return wrap_delta(previous, current, self.bits)
 
     def delta_rad(self, previous: int, current: int) -> float:
         """Wheel rotation in rad from ``previous`` to ``current`` raw count."""
