@@ -1,0 +1,289 @@
+"""Replay: a candump log of 1 M frames → trajectory, frames/s (``amrbridge.replay.replay`` vs a cantools loop).
+
+The log (skid-steer, amr_drive profile: ENC_FB_n every 10 ms per wheel, DRIVE_HB_n every 100 ms, valid
+counters and CRCs from the firmware-side encoder) is generated once into out/bench-cache/ and reused;
+generation time is reported apart and is in no other figure.
+
+Figures (frames/s, median of runs):
+
+- ``parse``: ``can.LogReader`` over the file alone (the floor of any replay through python-can);
+- ``replay.file``: ``replay(can.LogReader(path), …)``, what ``amrbridge replay`` does;
+- ``replay.memory``: ``replay(messages, …)`` on the frames already in memory (decode + estimator only);
+- ``cantools.memory``: the loop a user would write on the same in-memory frames: ``db.decode_message`` per
+  frame, tick unwrapping, numpy ``lstsq`` forward kinematics per complete set, Euler integration;
+- ``vectorised.file``: a prototype fast path (numpy over the whole file: candump text → ids / payloads, CRC and
+  counter checks, tick unwrapping, FK as one matrix product, ``integrate_many``) for regular logs of a
+  fixed-geometry drive — a proposal, checked against ``replay()``'s final pose.
+
+A cProfile of ``replay.file`` on the first frames names where the time goes (µs per frame, own time).
+"""
+
+from __future__ import annotations
+
+import cProfile
+import math
+import pstats
+import time
+from itertools import islice
+from pathlib import Path
+
+import common
+from common import FeedbackSource, Reporter
+
+CONFIG = "skid_steer"
+RATE = 100.0  # ENC_FB_n cycle: 10 ms
+HB_EVERY = 10  # DRIVE_HB_n: 100 ms
+
+
+def log_path(frames: int) -> Path:
+    return common.CACHE / f"replay-{CONFIG}-{frames}.log"
+
+
+def generate(path: Path, frames: int) -> float:
+    """Write the candump log (atomic: .tmp then rename). Returns the seconds it took."""
+    cfg = common.bench_config(CONFIG)
+    src = FeedbackSource(cfg, rate=RATE)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    t = time.perf_counter()
+    n = 0
+    k = 0
+    t0 = 1_700_000_000.0
+    with tmp.open("w") as f:
+        while n < frames:
+            stamp = t0 + k / RATE
+            out = src.set_at(k, stamp)
+            if k % HB_EVERY == 5:
+                out += src.heartbeats(k // HB_EVERY, stamp + 0.002)
+            lines = []
+            for j, m in enumerate(out):
+                if n >= frames:
+                    break
+                ts = m.timestamp + j * 1e-4  # frames of one cycle follow each other on the wire
+                lines.append(f"({ts:.6f}) can0 {m.arbitration_id:03X}#{bytes(m.data).hex().upper()}\n")
+                n += 1
+            f.writelines(lines)
+            k += 1
+    tmp.replace(path)
+    return time.perf_counter() - t
+
+
+# --------------------------------------------------------------------------------------------------- loops
+
+
+def cantools_loop(messages, cfg, protocol) -> tuple[float, float, float, int]:
+    """What a user would write with cantools and numpy; returns the final pose and the step count."""
+    import numpy as np
+
+    db = protocol.database
+    model = cfg.drive.model
+    n = model.n_wheels
+    K = np.column_stack([model.inverse(e).wheel_speeds for e in np.eye(3)])
+    wheel_of = {}
+    for w in protocol.wheels:
+        msg = db.get_message_by_name(w.messages["feedback"])
+        wheel_of[msg.name] = (w.index, w.messages["position"], w.counter)
+    last_raw: list[int | None] = [None] * n
+    pending = np.zeros(n)
+    fresh = [False] * n
+    last_t = None
+    x = y = th = 0.0
+    steps = 0
+    for msg in messages:
+        m = db.get_message_by_frame_id(msg.arbitration_id)
+        d = m.decode(msg.data)
+        info = wheel_of.get(m.name)
+        if info is None:
+            continue
+        i, sig, spec = info
+        raw = int(d[sig])
+        if last_raw[i] is not None:
+            dticks = (raw - last_raw[i]) & 0xFFFFFFFF
+            if dticks >= 1 << 31:
+                dticks -= 1 << 32
+            pending[i] += spec.direction * dticks * 2 * math.pi / spec.ticks_per_wheel_rev
+            fresh[i] = True
+        last_raw[i] = raw
+        if all(fresh):
+            t = msg.timestamp
+            if last_t is not None and t > last_t:
+                dt = t - last_t
+                vx, vy, wz = np.linalg.lstsq(K, pending / dt, rcond=None)[0]
+                c, s = math.cos(th), math.sin(th)
+                x += (c * vx - s * vy) * dt
+                y += (s * vx + c * vy) * dt
+                th += wz * dt
+                steps += 1
+            last_t = t
+            pending[:] = 0.0
+            fresh = [False] * n
+        elif last_t is None and all(r is not None for r in last_raw):
+            last_t = msg.timestamp
+    return x, y, th, steps
+
+
+_J1850 = None
+
+
+def vectorised_replay(path: Path, cfg, protocol):
+    """Prototype: the whole candump file with numpy. Assumes what it checks: 8-byte standard frames, the
+    amr_drive ENC_FB layout (int32 ticks, rolling counter in byte 6, CRC-8 in byte 7) and a regular log (every
+    wheel once per cycle, in one order). Returns (x, y, theta, steps) or raises ValueError."""
+    import numpy as np
+
+    from amrbridge.can.fastdecode import _table
+    from amrbridge.odometry import Pose2D, integrate_many
+
+    table = np.array(_table(0x1D), dtype=np.uint8)
+    data = path.read_bytes().translate(bytes.maketrans(b"()#", b"   "))
+    tok = data.split()
+    if len(tok) % 4:
+        raise ValueError("not a plain candump log")
+    ids_tok = tok[2::4]
+    pay_tok = tok[3::4]
+    if any(len(t) != 3 for t in ids_tok[:1000]) or any(len(t) != 16 for t in pay_tok[:1000]):
+        raise ValueError("not 8-byte standard frames")
+    stamps = np.array(tok[0::4]).astype(np.float64)
+    ids = np.frombuffer(bytes.fromhex((b"0" + b"0".join(ids_tok)).decode()), dtype=">u2").astype(np.int64)
+    payload = np.frombuffer(bytes.fromhex(b"".join(pay_tok).decode()), dtype=np.uint8).reshape(-1, 8)
+    if len(ids) != len(stamps) or len(payload) != len(stamps):
+        raise ValueError("irregular frames")
+    wheels = protocol.wheels
+    enc_ids = []
+    for w in wheels:
+        m = protocol.database.get_message_by_name(w.messages["feedback"])
+        enc_ids.append(m.frame_id)
+    sel = np.isin(ids, enc_ids)
+    eid, ep, et = ids[sel], payload[sel], stamps[sel]
+    # CRC-8/SAE-J1850 over the 2-byte id (LE) + 7 data bytes, every frame at once
+    crc = np.full(len(eid), 0xFF, dtype=np.uint8)
+    for col in (eid & 0xFF, eid >> 8):
+        crc = table[crc ^ col.astype(np.uint8)]
+    for j in range(7):
+        crc = table[crc ^ ep[:, j]]
+    if np.any((crc ^ 0xFF) != ep[:, 7]):
+        raise ValueError("CRC errors: fall back to replay()")
+    n = len(wheels)
+    m = len(eid) // n
+    order = np.array(enc_ids)
+    grid = eid[:m * n].reshape(m, n)
+    if not np.all(grid == order):
+        raise ValueError("irregular log: fall back to replay()")
+    ticks = ep[:m * n, :4].copy().view("<i4").reshape(m, n).astype(np.int64)
+    counters = (ep[:m * n, 6] >> 4).reshape(m, n).astype(np.int64)
+    if np.any((np.diff(counters, axis=0) % 16) != 1):
+        raise ValueError("rolling counter gaps")
+    d = np.diff(ticks, axis=0)
+    d = (d + (1 << 31)) % (1 << 32) - (1 << 31)
+    scale = np.array([w.counter.direction * 2 * math.pi / w.counter.ticks_per_wheel_rev for w in wheels])
+    delta = d * scale
+    set_stamp = et[:m * n].reshape(m, n).max(axis=1)
+    dts = np.diff(set_stamp)
+    model = cfg.drive.model
+    M = np.column_stack([model.forward(e).twist for e in np.eye(n)])
+    twists = (delta / dts[:, None]) @ M.T
+    traj = integrate_many(Pose2D(), twists, dts, cfg.drive.odometry.integration)
+    x, y, th = traj[-1]
+    return float(x), float(y), float(th), len(dts)
+
+
+# --------------------------------------------------------------------------------------------------- main
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = common.base_parser(__doc__.splitlines()[0])
+    p.add_argument("--frames", type=int, default=None, help="frames in the log (default 1 M)")
+    p.add_argument("--profile-frames", type=int, default=200_000)
+    args = p.parse_args(argv)
+    if args.quick:
+        args.frames = args.frames or 5000
+        args.runs = args.runs or 1
+        args.profile_frames = 2000
+    args.frames = args.frames or 1_000_000
+    args.runs = args.runs or 3
+    import can
+
+    from amrbridge.can.protocol import compile_protocol
+    from amrbridge.replay import replay
+
+    rep = Reporter("replay", args.out)
+    path = log_path(args.frames)
+    gen_s = None
+    if not path.exists():
+        gen_s = generate(path, args.frames)
+    cfg = common.bench_config(CONFIG)
+    protocol = compile_protocol(cfg.protocol)
+    model, integ = cfg.drive.model, cfg.drive.odometry.integration
+    N = args.frames
+    extra = {"config": CONFIG, "frames": N, "log": str(path.relative_to(common.ROOT)),
+             "log_mb": round(path.stat().st_size / 1e6, 1)}
+    figs: dict[str, list[float]] = {}
+    messages = None
+    result = None
+    cantools_pose = vec_pose = None
+    for _ in range(args.runs):
+        t = time.perf_counter()
+        messages = list(can.LogReader(path))
+        figs.setdefault("parse", []).append(N / (time.perf_counter() - t))
+        t = time.perf_counter()
+        result = replay(can.LogReader(path), protocol, model, integ)
+        figs.setdefault("replay.file", []).append(N / (time.perf_counter() - t))
+        t = time.perf_counter()
+        replay(messages, protocol, model, integ)
+        figs.setdefault("replay.memory", []).append(N / (time.perf_counter() - t))
+        t = time.perf_counter()
+        cantools_pose = cantools_loop(messages, cfg, protocol)
+        figs.setdefault("cantools.memory", []).append(N / (time.perf_counter() - t))
+        t = time.perf_counter()
+        try:
+            vec_pose = vectorised_replay(path, cfg, protocol)
+            figs.setdefault("vectorised.file", []).append(N / (time.perf_counter() - t))
+        except ValueError as exc:
+            vec_pose = str(exc)
+    assert result is not None and messages is not None
+    pose = result.pose
+    notes = {"parse": "can.LogReader alone", "replay.file": "amrbridge replay's path",
+             "replay.memory": "decode + estimator, frames in memory",
+             "cantools.memory": "db.decode_message + lstsq per set",
+             "vectorised.file": "prototype: numpy over the whole file"}
+    for key, vals in figs.items():
+        rep.figure(f"{key}.frames_per_s", vals, "frames/s", **extra, note=notes[key])
+    for key in ("replay.file", "replay.memory", "cantools.memory", "vectorised.file", "parse"):
+        if key in figs:
+            rep.figure(f"{key}.us_per_frame", [1e6 / v for v in figs[key]], "us", **extra)
+    ratio = [r / c for r, c in zip(figs["replay.memory"], figs["cantools.memory"], strict=True)]
+    rep.figure("ratio.replay_over_cantools", ratio, "x", **extra, note="in memory, same run")
+    if "vectorised.file" in figs:
+        ratio = [v / r for v, r in zip(figs["vectorised.file"], figs["replay.file"], strict=True)]
+        rep.figure("ratio.vectorised_over_replay", ratio, "x", **extra, note="from the file, same run")
+    rep.figure("replay.steps", result.steps, "steps", **extra, bad=result.bad, used=result.used,
+               final_pose=[pose.x, pose.y, pose.theta])
+    if cantools_pose is not None:
+        dx = math.hypot(cantools_pose[0] - pose.x, cantools_pose[1] - pose.y)
+        rep.figure("check.cantools_vs_replay", dx, "m", **extra, note="final position difference (Euler vs exact)")
+    if isinstance(vec_pose, tuple):
+        dx = math.hypot(vec_pose[0] - pose.x, vec_pose[1] - pose.y)
+        rep.figure("check.vectorised_vs_replay", dx, "m", **extra, steps=vec_pose[3],
+                   dtheta=abs(vec_pose[2] - pose.theta), note="final position difference")
+    elif vec_pose is not None:
+        rep.figure("check.vectorised_vs_replay", None, "m", **extra, note=f"not applicable: {vec_pose}")
+    if gen_s is not None:
+        rep.figure("log_generation_s", gen_s, "s", **extra, note="once, cached (firmware encoder)")
+    # where the time goes
+    prof = cProfile.Profile()
+    k = min(args.profile_frames, N)
+    prof.enable()
+    replay(islice(can.LogReader(path), k), protocol, model, integ)
+    prof.disable()
+    stats = pstats.Stats(prof)
+    rows = sorted(stats.stats.items(), key=lambda kv: kv[1][2], reverse=True)[:10]
+    for (file, line, func), (_cc, nc, tt, ct, _callers) in rows:
+        where = f"{Path(file).name}:{line}:{func}"
+        rep.figure(f"profile.{where}", tt / k * 1e6, "us/frame", **extra, calls_per_frame=round(nc / k, 3),
+                   cum_us_per_frame=round(ct / k * 1e6, 3), note="own time under cProfile")
+    rep.table("replay: candump log → trajectory")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

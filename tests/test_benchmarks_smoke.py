@@ -1,0 +1,59 @@
+"""The benchmarks in their tiny mode (``--quick``), so they cannot rot: each runs, exits 0 and prints figures.
+
+Every figure is one JSON line with the machine it ran on; the numbers themselves are not checked here (a
+quick run on a shared machine measures nothing): see benchmarks/README.md for the real runs.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH = ROOT / "benchmarks"
+
+# benchmark → figures it must print (a prefix of the name is enough)
+EXPECTED = {
+    "ingest": ["skid_steer.max.direct.cpu_per_frame", "skid_steer.max.naive.cpu_per_frame",
+               "skid_steer.max.ratio.naive_over_direct", "skid_steer.paced.e2e.cpu_per_frame",
+               "breakdown.skid_steer.step.forward", "profile.skid_steer."],
+    "latency": ["pose.every_2ms.p99", "cmd.control_1000hz.p99"],
+    "bench_replay": ["replay.file.frames_per_s", "cantools.memory.frames_per_s", "ratio.replay_over_cantools",
+                     "check.vectorised_vs_replay", "profile."],
+    "kinematics": ["differential.forward.vectorised", "mecanum.inverse.speedup", "steered.forward.scalar"],
+    "soak": ["dropped_frames", "rss_slope", "frames_consumed_per_s"],
+    "fleet": ["n1.poses_per_s_per_robot.min", "n1.lost", "max_n_sustained"],
+}
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("name", list(EXPECTED))
+def test_benchmark_quick_mode_runs_and_prints_figures(name, tmp_path):
+    out = tmp_path / "results.jsonl"
+    proc = subprocess.run([sys.executable, str(BENCH / f"{name}.py"), "--quick", "--out", str(out)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=55)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
+    assert rows, proc.stderr[-3000:]
+    assert [json.loads(line) for line in out.read_text().splitlines()] == rows  # the same lines in --out
+    for r in rows:
+        assert r["bench"] and r["name"] and "value" in r and r["unit"]
+        assert {"cpu", "cores", "python", "numpy", "python-can", "zenoh"} <= r["machine"].keys()
+    names = [r["name"] for r in rows]
+    for want in EXPECTED[name]:
+        assert any(n.startswith(want) for n in names), (want, names)
+    assert "median" in proc.stderr  # the human table
+
+
+def test_run_all_knows_every_benchmark():
+    sys.path.insert(0, str(BENCH))
+    try:
+        import run_all
+    finally:
+        sys.path.remove(str(BENCH))
+    assert set(run_all.BENCHES) == set(EXPECTED)
+    assert all((BENCH / f"{n}.py").is_file() for n in run_all.BENCHES)
