@@ -74,6 +74,8 @@ class ControlSection:
     heartbeat_timeout: float = spec(0.5, unit="s", doc="fault when the firmware heartbeat is older",
                                     rule="gt0")
     status_rate: float = spec(2.0, unit="Hz", doc="status and wheels publish rate", rule="gt0")
+    max_feedback_speed: float = spec(500.0, unit="rad/s", doc="feedback faster than this is refused as "
+                                                               "implausible (corrupted frames)", rule="gt0")
     frame_id: str = spec("odom", doc="nav_msgs/Odometry header.frame_id")
     child_frame_id: str = spec("base_link", doc="nav_msgs/Odometry child_frame_id")
 

@@ -16,12 +16,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from amrbridge.errors import ProtocolError
 from amrbridge.kinematics.model import DriveModel
 from amrbridge.kinematics.wheels import WheelType
 from amrbridge.odometry import Integration, Pose2D, Twist2D, integrate
 
 #: A step shorter than this (s) is merged into the next one: two sets with the same stamp give no speed.
 MIN_STEP = 1e-5
+#: Shortest interval over which a position jump is judged against the speed limit [s] (frame jitter).
+JUMP_WINDOW = 0.02
+
+
+class ImplausibleFeedback(ProtocolError):
+    """A frame that decodes but cannot be true (a wheel faster than any wheel of this robot turns): the
+    profiles without a CRC (ODrive floats, VESC) let corrupted payloads through the decoder."""
+
+    reason = "implausible"
 
 
 @dataclass(slots=True)
@@ -60,8 +70,9 @@ class Estimator:
     :class:`OdometryStep` means a new pose is ready to publish."""
 
     def __init__(self, model: DriveModel, integration: Integration = Integration.EXACT,
-                 pose: Pose2D | None = None) -> None:
+                 pose: Pose2D | None = None, max_speed: float = math.inf) -> None:
         self.model = model
+        self.max_speed = max_speed  # rad/s: faster feedback is refused (ImplausibleFeedback)
         self.integration = integration
         self.wheels = [WheelState(w.name) for w in model.wheels]
         self._measured = [i for i, w in enumerate(model.wheels)
@@ -94,8 +105,15 @@ class Estimator:
     def on_encoder(self, wheel: int, stamp: float, *, raw_count: int | None = None, counter_spec=None,
                    position: float | None = None, velocity: float | None = None,
                    status: int = 0) -> OdometryStep | None:
-        """One encoder frame of wheel index ``wheel``. Returns a step when this completes a set."""
+        """One encoder frame of wheel index ``wheel``. Returns a step when this completes a set.
+
+        Raises:
+            ImplausibleFeedback: a speed, or a position step, beyond ``max_speed``; the wheel's baseline moves
+                to the new reading so a genuine counter reset costs one interval, not every later frame.
+        """
         w = self.wheels[wheel]
+        if velocity is not None and not abs(velocity) <= self.max_speed:  # also NaN
+            raise ImplausibleFeedback(f"wheel '{w.name}': speed {velocity!r} rad/s beyond {self.max_speed}")
         w.status = status
         w.frames += 1
         previous_velocity = w.velocity
@@ -119,7 +137,12 @@ class Estimator:
             first = w.last_stamp is None
             if not first:
                 delta = 0.5 * (previous_velocity + w.velocity) * (stamp - w.last_stamp)
-        w.last_stamp = stamp
+        last_stamp, w.last_stamp = w.last_stamp, stamp
+        if delta is not None and math.isfinite(self.max_speed):
+            window = max(JUMP_WINDOW, stamp - last_stamp) if last_stamp is not None else JUMP_WINDOW
+            if not abs(delta) <= 2.0 * self.max_speed * window:
+                raise ImplausibleFeedback(f"wheel '{w.name}': position step {delta!r} rad in {window:.3f} s "
+                                          f"is faster than {self.max_speed} rad/s; re-baselined")
         if first:
             if self._is_measured[wheel] and not w.baselined:
                 # the clock starts when every measured wheel has its baseline: no motion is lost

@@ -235,3 +235,22 @@ def test_velocity_frames_of_a_position_tracked_wheel_add_nothing(diff):
             est.on_encoder(i, k * DT + 1e-4, raw_count=raw_of(speeds[i] * k * DT), counter_spec=SPEC)  # STATUS_5
     want = integrate(Pose2D(), Twist2D(*TWIST), 50 * DT)
     assert est.pose.theta == pytest.approx(want.theta, abs=0.01)
+
+
+def test_implausible_feedback_is_refused_and_rebaselines():
+    from amrbridge.estimator import ImplausibleFeedback
+    from amrbridge.kinematics import drives
+
+    model = drives.differential(0.1, 0.5)
+    est = Estimator(model, max_speed=100.0)
+    with pytest.raises(ImplausibleFeedback, match="speed"):
+        est.on_encoder(0, 0.0, position=0.0, velocity=float("nan"))
+    est.on_encoder(0, 0.0, position=0.0)
+    est.on_encoder(1, 0.0, position=0.0)
+    with pytest.raises(ImplausibleFeedback, match="position step"):
+        est.on_encoder(0, 0.01, position=1e6)  # a corrupted float position: 1e8 rad/s
+    est.on_encoder(1, 0.01, position=0.1)
+    # the next frames continue from the new baseline: no jump of 1e6 rad enters the odometry
+    est.on_encoder(0, 0.02, position=1e6 + 0.1)
+    est.on_encoder(1, 0.02, position=0.2)
+    assert abs(est.pose.x) < 0.1

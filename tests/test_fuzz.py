@@ -54,7 +54,7 @@ def _fuzz_frames(name):
         c = bridge.counters
         assert c.frames == len(batch)
         assert c.feedback + sum(c.bad_frames.values()) + c.error_frames == len(batch)  # every frame accounted
-        assert set(c.bad_frames) <= {"unknown_id", "bad_dlc", "counter", "crc", "range", "unsupported"}
+        assert set(c.bad_frames) <= {"unknown_id", "bad_dlc", "counter", "crc", "range", "unsupported", "implausible"}
         p = bridge.estimator.pose
         assert all(math.isfinite(v) for v in (p.x, p.y, p.theta))
         assert c.setpoint_frames == 0 and not bridge._commanded.any()  # frames never cause setpoints

@@ -35,7 +35,7 @@ from amrbridge.can.bus import FrameReader, open_bus_from_section, send
 from amrbridge.can.protocol import FeedbackKind, FrameError, Protocol, compile_protocol
 from amrbridge.config import Config
 from amrbridge.errors import LinkError
-from amrbridge.estimator import Estimator, OdometryStep
+from amrbridge.estimator import Estimator, ImplausibleFeedback, OdometryStep
 from amrbridge.kinematics.wheels import WheelType
 from amrbridge.safety import Action, CommandGate, Infeasible, SlipFlag, TrackingCheck, redundancy, residual_check
 from amrbridge.service.handoff import LatestSlot, to_loop
@@ -58,7 +58,8 @@ class Bridge:
         self.model = config.drive.model
         # every frame the bridge uses is resolved now: a missing message or signal fails construction
         self.protocol: Protocol = protocol if protocol is not None else compile_protocol(config.protocol)
-        self.estimator = Estimator(self.model, config.drive.odometry.integration)
+        self.estimator = Estimator(self.model, config.drive.odometry.integration,
+                                   max_speed=config.control.max_feedback_speed)
         self.counters = Counters()
         self.state = State.STOPPED
         self.last_error: str | None = None
@@ -224,14 +225,22 @@ class Bridge:
                 c.bad_frames[exc.reason] += 1
                 self.last_error = str(exc)
                 continue
-            c.feedback += 1
             if fb.kind is FeedbackKind.ENCODER:
+                try:
+                    step = est.on_encoder(fb.wheel, fb.timestamp, raw_count=fb.raw_count,
+                                          counter_spec=fb.counter_spec, position=fb.position_rad,
+                                          velocity=fb.velocity_rad_s, status=fb.status)
+                except ImplausibleFeedback as exc:
+                    c.bad_frames[exc.reason] += 1
+                    self.last_error = str(exc)
+                    continue
+                c.feedback += 1
                 self._last_rx[fb.wheel] = now
-                step = est.on_encoder(fb.wheel, fb.timestamp, raw_count=fb.raw_count, counter_spec=fb.counter_spec,
-                                      position=fb.position_rad, velocity=fb.velocity_rad_s, status=fb.status)
                 if step is not None:
                     self._on_step(step)
-            elif fb.kind is FeedbackKind.STEERING:
+                continue
+            c.feedback += 1
+            if fb.kind is FeedbackKind.STEERING:
                 est.on_steering(fb.wheel, fb.timestamp, fb.steering_rad)
             else:
                 self._last_hb[fb.wheel] = now
