@@ -60,9 +60,10 @@ class OdometryStep:
     pose: Pose2D
     twist: Twist2D
     dt: float
-    residual: float
-    wheel_residuals: np.ndarray
-    wheel_speeds: np.ndarray
+    residual: float  # of the (weighted) forward solve [m/s]
+    wheel_residuals: np.ndarray | None  # per wheel, unweighted; None on the fixed-geometry fast path
+    wheel_speeds: tuple[float, ...]  # ψ̇ per wheel over the step [rad/s]
+    raw_residual: float | None = None  # unweighted residual over all wheels [m/s]
 
 
 class Estimator:
@@ -72,6 +73,7 @@ class Estimator:
     def __init__(self, model: DriveModel, integration: Integration = Integration.EXACT,
                  pose: Pose2D | None = None, max_speed: float = math.inf) -> None:
         self.model = model
+        self._fast = model.fixed_geometry
         self.max_speed = max_speed  # rad/s: faster feedback is refused (ImplausibleFeedback)
         self.integration = integration
         self.wheels = [WheelState(w.name) for w in model.wheels]
@@ -201,16 +203,22 @@ class Estimator:
         dt = stamp - self._last_step_stamp
         if dt < MIN_STEP:
             return None  # keep pending travel for the next set
-        speeds = np.fromiter((w.pending / dt for w in self.wheels), float, self.model.n_wheels)
+        speeds = tuple(w.pending / dt for w in self.wheels)
         for w in self.wheels:
             w.pending = 0.0
-        steering = self._steering if self._steer else None
-        fk = self.model.forward(speeds, steering, weights=self.weights)
-        twist = Twist2D(float(fk.twist[0]), float(fk.twist[1]), float(fk.twist[2]))
+        if self._fast and self.weights is None:  # fixed geometry: precomputed gains, no numpy per step
+            vx, vy, wz, residual = self.model.forward_fixed(speeds)
+            wheel_res, raw = None, residual
+        else:
+            steering = self._steering if self._steer else None
+            fk = self.model.forward(speeds, steering, weights=self.weights)
+            vx, vy, wz = float(fk.twist[0]), float(fk.twist[1]), float(fk.twist[2])
+            residual, wheel_res = fk.residual, fk.wheel_residuals
+            raw = float(math.sqrt(wheel_res @ wheel_res))
+        twist = Twist2D(vx, vy, wz)
         self.pose = integrate(self.pose, twist, dt, self.integration)
         self.twist = twist
         self._last_step_stamp = stamp
         self.seq += 1
-        self.last = OdometryStep(stamp=stamp, seq=self.seq, pose=self.pose, twist=twist, dt=dt,
-                                 residual=fk.residual, wheel_residuals=fk.wheel_residuals, wheel_speeds=speeds)
+        self.last = OdometryStep(stamp, self.seq, self.pose, twist, dt, residual, wheel_res, speeds, raw)
         return self.last

@@ -243,6 +243,11 @@ def wrap_delta(prev: int, curr: int, bits: int) -> int:
         ValueError: ``bits`` is not an int in [1, 64].
     """
     _check_bits(bits)
+    return wrap_delta_unchecked(prev, curr, bits)
+
+
+def wrap_delta_unchecked(prev: int, curr: int, bits: int) -> int:
+    """:func:`wrap_delta` for callers that validated ``bits`` once (the per-frame path)."""
     d = (curr - prev) & ((1 << bits) - 1)
     return d - (1 << bits) if d >> (bits - 1) else d
 

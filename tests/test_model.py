@@ -216,3 +216,25 @@ def test_model_construction_checks():
         DriveModel(wheels=(w,), groups=(SteeringGroup(Coupling.PARALLEL, ("a",)),))
     with pytest.raises(ValueError, match="unknown wheel"):
         DriveModel(wheels=(w,), groups=(SteeringGroup(Coupling.PARALLEL, ("zz",)),))
+
+
+@pytest.mark.parametrize("kind, over", [(DriveType.DIFFERENTIAL, {}), (DriveType.SKID_STEER, {}),
+                                        (DriveType.MECANUM, {}), (DriveType.OMNI, {"wheel_count": 5})],
+                         ids=lambda k: getattr(k, "value", ""))
+@settings(max_examples=50, deadline=None)
+@given(speeds=st.lists(st.floats(-30, 30), min_size=5, max_size=5))
+def test_fast_fixed_forward_equals_the_least_squares_solve(kind, over, speeds):
+    model = build(kind, **over)
+    assert model.fixed_geometry
+    s = speeds[:model.n_wheels]
+    fk = model.forward(s)
+    vx, vy, wz, res = model.forward_fixed(s)
+    np.testing.assert_allclose([vx, vy, wz], fk.twist, atol=1e-9)
+    assert res == pytest.approx(fk.residual, abs=1e-9)
+
+
+def test_fast_forward_refuses_steered_drives():
+    model = build(DriveType.STEERED)
+    assert not model.fixed_geometry
+    with pytest.raises(ValueError, match="without steering"):
+        model.forward_fixed([1.0, 2.0, 3.0])

@@ -38,7 +38,7 @@ from amrbridge.can import profiles as P
 from amrbridge.can.fastdecode import Decoder, RangeViolation, compile_decoder, make_crc8_sae_j1850
 from amrbridge.can.profiles import ProtocolSpec, WheelLink
 from amrbridge.errors import ConfigError, ProtocolError
-from amrbridge.odometry import wrap_delta
+from amrbridge.odometry import wrap_delta_unchecked
 
 __all__ = [
     "EXT_FLAG",
@@ -143,7 +143,7 @@ class CounterSpec:
 
     def delta(self, previous: int, current: int) -> int:
         """Ticks from ``previous`` to ``current`` raw count across a wrap (|result| ≤ 2**(bits-1))."""
-        return wrap_delta(previous, current, self.bits)
+        return wrap_delta_unchecked(previous, current, self.bits)  # bits checked by the DBC signal
 
     def delta_rad(self, previous: int, current: int) -> float:
         """Wheel rotation in rad from ``previous`` to ``current`` raw count."""

@@ -135,6 +135,8 @@ class DriveModel:
     _fixed_a: np.ndarray | None = field(init=False, repr=False)
     _fixed_rows: tuple[tuple[int, int], ...] = field(init=False, repr=False)
     _fixed_rank: int = field(init=False, repr=False)
+    _fk_gain: tuple[tuple[float, ...], ...] | None = field(init=False, repr=False)
+    _fk_res: tuple[tuple[float, ...], ...] | None = field(init=False, repr=False)
     _constraint: np.ndarray = field(init=False, repr=False)
     _projector: np.ndarray = field(init=False, repr=False)
 
@@ -172,12 +174,27 @@ class DriveModel:
             set_(self, "_fixed_pinv", None)
             set_(self, "_fixed_rows", ())
             set_(self, "_fixed_rank", 0)
+            set_(self, "_fk_gain", None)
+            set_(self, "_fk_res", None)
         else:
             a, owners = self._stack(np.zeros(0))
             set_(self, "_fixed_a", a)
             set_(self, "_fixed_pinv", np.linalg.pinv(a, rcond=1e-9))
             set_(self, "_fixed_rows", owners)
             set_(self, "_fixed_rank", _rank(a))
+            # twist = K·ψ̇ and residual = ‖M·ψ̇‖ with K = P·B, M = (A·P − I)·B, B mapping wheel speeds to the
+            # right-hand side (gain on each wheel's rolling row): the per-frame path in plain floats
+            b_map = np.zeros((len(owners), self.n_wheels))
+            for r, (i, kind) in enumerate(owners):
+                if kind == 0:
+                    b_map[r, i] = rolling_gain(self.wheels[i])
+            pinv = self._fixed_pinv
+            k_mat = pinv @ b_map
+            m_mat = (a @ pinv - np.eye(len(owners))) @ b_map
+            m_mat[np.abs(m_mat) < 1e-12] = 0.0
+            rows = tuple(tuple(float(v) for v in row) for row in m_mat if np.any(row))
+            set_(self, "_fk_gain", tuple(tuple(float(v) for v in row) for row in k_mat))
+            set_(self, "_fk_res", rows)
 
     # ------------------------------------------------------------------ structure
 
@@ -283,6 +300,35 @@ class DriveModel:
         rank = self._fixed_rank if pinv is not None else _rank(aw)  # the SVD is most of forward()'s cost
         return ForwardResult(twist=twist, residual=float(np.sqrt(res_w @ res_w)),
                              wheel_residuals=np.sqrt(per_wheel), rank=rank)
+
+    @property
+    def fixed_geometry(self) -> bool:
+        """No steering enters forward kinematics: :meth:`forward_fixed` applies."""
+        return self._fk_gain is not None
+
+    def forward_fixed(self, wheel_speeds: Sequence[float]) -> tuple[float, float, float, float]:
+        """(vx, vy, wz, residual) of :meth:`forward` for a fixed-geometry drive without weights, in plain
+        floats from matrices precomputed at construction (about 1 µs; ``forward`` builds numpy arrays).
+
+        Raises:
+            ValueError: the drive has steerable or measured castor wheels (use :meth:`forward`).
+        """
+        k = self._fk_gain
+        if k is None:
+            raise ValueError(f"{self.name}: forward_fixed needs a drive without steering")
+        kx, ky, kw = k
+        vx = vy = wz = 0.0
+        for i, s in enumerate(wheel_speeds):
+            vx += kx[i] * s
+            vy += ky[i] * s
+            wz += kw[i] * s
+        res = 0.0
+        for row in self._fk_res:  # empty when the wheels carry no redundancy
+            r = 0.0
+            for i, s in enumerate(wheel_speeds):
+                r += row[i] * s
+            res += r * r
+        return vx, vy, wz, math.sqrt(res)
 
     # ------------------------------------------------------------------ inverse
 

@@ -77,38 +77,41 @@ class TrackingCheck:
         self.window = window
         self.acceleration = acceleration
         self._since: list[float | None] = [None] * len(names)
-        self._expected = np.zeros(len(names))
+        self._expected = [0.0] * len(names)
         self._last: float | None = None
 
-    def update(self, now: float, commanded: np.ndarray, measured: np.ndarray) -> list[SlipFlag]:
-        commanded = np.asarray(commanded, dtype=float)
+    def update(self, now: float, commanded, measured) -> list[SlipFlag]:
+        """One odometry step: ``commanded`` / ``measured`` wheel speeds [rad/s], in wheel order."""
+        exp = self._expected
         if self._last is None:  # start from where the wheels are
-            self._expected = np.asarray(measured, dtype=float).copy()
+            exp[:] = [float(m) for m in measured]
             dt = 0.0
         else:
             dt = max(0.0, now - self._last)
         self._last = now
         step = self.acceleration * dt if math.isfinite(self.acceleration) else math.inf
-        self._expected += np.clip(commanded - self._expected, -step, step)
         flags = []
-        for i, name in enumerate(self.names):
-            expected = float(self._expected[i])
-            err = float(measured[i]) - expected
-            if abs(err) <= self.tolerance:
+        tol = self.tolerance
+        for i, c in enumerate(commanded):
+            d = c - exp[i]
+            exp[i] += step if d > step else (-step if d < -step else d)
+            err = measured[i] - exp[i]
+            if -tol <= err <= tol:
                 self._since[i] = None
                 continue
-            if self._since[i] is None:
-                self._since[i] = now
             since = self._since[i]
+            if since is None:
+                self._since[i] = since = now
             if now - since >= self.window:
-                kind = "spinning faster than commanded (slip)" if abs(measured[i]) > abs(expected) \
+                name = self.names[i]
+                kind = "spinning faster than commanded (slip)" if abs(measured[i]) > abs(exp[i]) \
                     else "slower than commanded (stall or locked)"
-                flags.append(SlipFlag("tracking", name, err,
-                                      f"wheel '{name}' {kind}: {measured[i]:.2f} vs {expected:.2f} rad/s "
+                flags.append(SlipFlag("tracking", name, float(err),
+                                      f"wheel '{name}' {kind}: {measured[i]:.2f} vs {exp[i]:.2f} rad/s "
                                       f"for {now - since:.2f} s"))
         return flags
 
     def reset(self) -> None:
         self._since = [None] * len(self.names)
-        self._expected[:] = 0.0
+        self._expected = [0.0] * len(self.names)
         self._last = None

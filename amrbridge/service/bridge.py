@@ -86,6 +86,7 @@ class Bridge:
                                        config.safety.tracking.window, config.safety.tracking.acceleration)
         self.flags: dict[str, SlipFlag] = {}  # slip checks flagged right now, by check name
         self._commanded = np.zeros(n)  # wheel speeds last sent [rad/s]
+        self._commanded_list = [0.0] * n  # the same as plain floats, for the per-step checks
         self._last_notes: tuple[str, ...] = ()
         self._setpoint_counter = [0] * n
         self._hb_counter = 0
@@ -272,8 +273,9 @@ class Bridge:
         if self._redundant:
             steering = self.estimator.steering if self._steer_idx else None
             # unweighted: a wheel the odometry already ignores must keep being seen by the check
-            raw = float(np.sqrt(step.wheel_residuals @ step.wheel_residuals))
-            flag = residual_check(self.model, step.wheel_speeds, steering, raw, sc.residual.threshold)
+            raw = step.raw_residual if step.raw_residual is not None else step.residual
+            flag = None if raw <= sc.residual.threshold else residual_check(
+                self.model, step.wheel_speeds, steering, raw, sc.residual.threshold)
         self._set_flag("residual", flag)
         if sc.residual.downweight:
             w = None
@@ -281,8 +283,8 @@ class Bridge:
                 w = np.ones(self.model.n_wheels)
                 w[self.model.wheel_names.index(flag.wheel)] = 0.0
             self.estimator.weights = w
-        measured = np.fromiter((w.velocity for w in self.estimator.wheels), float, self.model.n_wheels)
-        tflags = self._tracking.update(time.monotonic(), self._commanded, measured)
+        measured = [w.velocity for w in self.estimator.wheels]
+        tflags = self._tracking.update(time.monotonic(), self._commanded_list, measured)
         self._set_flag("tracking", tflags[0] if tflags else None)
 
     def _set_flag(self, check: str, flag: SlipFlag | None) -> None:
@@ -393,6 +395,7 @@ class Bridge:
             return
         self.gate.reset()
         self._commanded[:] = 0.0
+        self._commanded_list = [0.0] * self.model.n_wheels
         frames: list[can.Message] = []
         if estop:
             frames.extend(protocol.encode_estop())
@@ -433,6 +436,7 @@ class Bridge:
             self._send_zero()
             return
         self._commanded[:] = speeds
+        self._commanded_list = [float(v) for v in speeds]
         self._send(frames)
 
     def _next_counter(self, i: int) -> int:
