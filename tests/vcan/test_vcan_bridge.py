@@ -20,7 +20,7 @@ import zenoh
 from amrbridge.can.protocol import FeedbackKind, compile_protocol
 from amrbridge.config import load_config
 
-pytestmark = pytest.mark.vcan
+pytestmark = [pytest.mark.vcan, pytest.mark.timeout(400)]  # processes start slowly under TCG
 
 ROOT = Path(__file__).resolve().parents[2]
 VCAN_CFG = ROOT / "config" / "differential_vcan.yaml"
@@ -208,3 +208,45 @@ def test_bridge_and_simulator_processes_and_zero_setpoints_on_sigterm(tmp_path, 
             stop(bridge)
         stop(sim)
     assert 0.3 <= moved < 0.4
+
+
+def test_interface_down_and_up_faults_then_resumes_without_a_jump(tmp_path, can_receivers):
+    """vcan0 set down under a running bridge: feedback stops (fault), the socket errors are survived, and
+    when the interface comes back odometry resumes from where it was."""
+    port = free_port()
+    yaml_path = robot_yaml(tmp_path, port)
+    before = can_receivers()
+    sim = start(["sim", "--config", str(yaml_path), "--watchdog", "0.5"])
+    bridge = client = None
+    try:
+        can_receivers.wait_above(before, timeout=SLOW, proc=sim)
+        before = can_receivers()
+        bridge = start(["run", "--config", str(yaml_path), "-q"])
+        can_receivers.wait_above(before, timeout=SLOW, proc=bridge)
+        client = open_client(port, SLOW)
+        wait_until(lambda: bool(client.poses), SLOW, "the first pose", bridge)
+        end = time.monotonic() + SLOW
+        while client.poses[-1]["x"] < 0.1:  # move a little so that a jump would show
+            if time.monotonic() > end:
+                pytest.fail("no motion")
+            client.pub.put(json.dumps({"vx": 0.3, "vy": 0.0, "wz": 0.0}))
+            time.sleep(0.05)
+        time.sleep(1.0)  # let the robot come to rest (cmd_vel_timeout 0.3 s)
+        x_rest = client.poses[-1]["x"]
+        n = len(client.poses)
+        subprocess.run(["ip", "link", "set", "down", "vcan0"], check=True, timeout=30)
+        time.sleep(1.0)  # the interface stays down for a second: no feedback, no poses
+        stalled = len(client.poses)
+        subprocess.run(["ip", "link", "set", "up", "vcan0"], check=True, timeout=30)
+        wait_until(lambda: len(client.poses) > stalled + 20, SLOW, "poses after the interface came back", bridge)
+        assert stalled - n < 30  # (almost) nothing while down
+        assert abs(client.poses[-1]["x"] - x_rest) < 0.01  # no jump from the counters that kept running
+        assert bridge.poll() is None  # survived
+    finally:
+        subprocess.run(["ip", "link", "set", "up", "vcan0"], timeout=30)
+        if client is not None:
+            client.close()
+        if bridge is not None:
+            code, _, err = stop(bridge)
+            assert code == 0, err
+        stop(sim)
