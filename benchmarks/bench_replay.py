@@ -191,10 +191,11 @@ def vectorised_replay(path: Path, cfg, protocol):
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = common.base_parser(__doc__.splitlines()[0])
+    p = common.base_parser(__doc__.splitlines()[0], blas_threads=1)
     p.add_argument("--frames", type=int, default=None, help="frames in the log (default 1 M)")
     p.add_argument("--profile-frames", type=int, default=200_000)
     args = p.parse_args(argv)
+    common.limit_blas_threads(args.blas_threads or None)
     if args.quick:
         args.frames = args.frames or 5000
         args.runs = args.runs or 1

@@ -89,9 +89,20 @@ def machine() -> dict[str, Any]:
             "cantools": _version("cantools"), "zenoh": _version("eclipse-zenoh"),
             "kernel": platform.release(),
             "git": _git_state(),
-            "openblas_env": {k: os.environ[k] for k in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE") if k in os.environ},
+            "openblas_env": {k: os.environ[k] for k in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE", "OPENBLAS_NUM_THREADS")
+                             if k in os.environ},
         }
     return _MACHINE
+
+
+def limit_blas_threads(n: int | None) -> None:
+    """Pin BLAS to ``n`` threads (before numpy is imported). Large products (vectorised FK of 1 M samples)
+    otherwise spawn one OpenBLAS thread per core, and on a shared 2-core machine they spin against each
+    other and everything else (measured 5–15x slower here); the bridge's own 3 × n products never thread."""
+    if n is None or "numpy" in sys.modules:
+        return
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, str(n))
 
 
 # ---------------------------------------------------------------------------------------------- figures
@@ -175,11 +186,13 @@ def _json_default(o: Any) -> Any:
     return str(o)
 
 
-def base_parser(description: str) -> argparse.ArgumentParser:
+def base_parser(description: str, blas_threads: int = 0) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=description)
     p.add_argument("--quick", action="store_true", help="tiny sizes (smoke test: seconds, not minutes)")
     p.add_argument("--runs", type=int, default=None, help="repetitions per figure (median reported)")
     p.add_argument("--out", default=None, help="also append the JSON lines to this file")
+    p.add_argument("--blas-threads", type=int, default=blas_threads,
+                   help=f"OPENBLAS/OMP/MKL_NUM_THREADS unless set (0 = numpy's default; default {blas_threads})")
     return p
 
 

@@ -257,6 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robots", default="")
     p.add_argument("--router-port", type=int, default=0)
     args = p.parse_args(argv)
+    common.limit_blas_threads(args.blas_threads or None)
     logging.basicConfig(level=logging.CRITICAL)
     if args.worker:
         asyncio.run(worker(args))

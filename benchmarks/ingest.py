@@ -169,17 +169,22 @@ class Bench:
             tx = can.Bus(interface="virtual", channel=cfg.can.channel, preserve_timestamps=True)
             naive_tx = can.Bus(interface="virtual", channel=naive_channel, preserve_timestamps=True)
             naive_rx = can.Bus(interface="virtual", channel=naive_channel)
+            dummy_tx = can.Bus(interface="virtual", channel=f"dummy-{naive_channel}", preserve_timestamps=True)
+            dummy_rx = can.Bus(interface="virtual", channel=f"dummy-{naive_channel}")
             reader = can.AsyncBufferedReader()
             notifier = can.Notifier(naive_rx, [reader], loop=asyncio.get_running_loop())
             self.tx, self.naive, self.naive_tx, self.reader = tx, naive, naive_tx, reader
+            self.dummy_tx, self.dummy_rx = dummy_tx, dummy_rx
             try:
                 await self._warm(peer)
                 results: dict[str, dict[str, list[float]]] = {}
-                variants = ["direct", "e2e", "naive"]
+                variants = ["direct", "e2e", "naive", "sender", "ticks"]
                 for r in range(a.runs):
-                    order = variants[r % 3:] + variants[:r % 3]
+                    order = variants[r % 5:] + variants[:r % 5]
                     for mode in ("max", "paced"):
                         for v in order:
+                            if v == "ticks" and mode == "max":
+                                continue
                             res = await self._one(v, mode)
                             for k, val in res.items():
                                 results.setdefault(f"{mode}.{v}", {}).setdefault(k, []).append(val)
@@ -189,7 +194,7 @@ class Bench:
                 counts = (await peer.ask("r"))["counts"]
             finally:
                 notifier.stop()
-                for b in (tx, naive_tx, naive_rx):
+                for b in (tx, naive_tx, naive_rx, dummy_tx, dummy_rx):
                     b.shutdown()
                 await peer.close()
                 with contextlib.suppress(Exception):
@@ -232,7 +237,8 @@ class Bench:
         sender = None
         await asyncio.sleep(0.05)
         with CpuClock() as clk:
-            if variant == "direct":
+            if variant in ("direct", "ticks"):
+                deliver = b._on_frames if variant == "direct" else (lambda batch: None)
                 if rate is None:
                     batch = self.args.batch
                     for s in common.batches(common.flatten(sets), batch):
@@ -246,23 +252,29 @@ class Bench:
                         batch = common.flatten(sets[j:due])
                         j = max(j, due)
                         if batch:
-                            b._on_frames(batch)
+                            deliver(batch)
                         await asyncio.sleep(max(0.0, start + j / rate - time.perf_counter()))
             else:
-                bus = self.tx if variant == "e2e" else self.naive_tx
+                bus = {"e2e": self.tx, "naive": self.naive_tx, "sender": self.dummy_tx}[variant]
                 sender = threading.Thread(target=send_frames, args=(bus, sets, rate, stop), daemon=True)
                 sender.start()
                 if variant == "e2e":
                     end = time.monotonic() + 120
                     while b.counters.frames - frames0 < n and time.monotonic() < end:
                         await asyncio.sleep(0.001)
-                else:
+                elif variant == "naive":
                     get, on_message = self.reader.get_message, self.naive.on_message
                     for _ in range(n):
                         on_message(await asyncio.wait_for(get(), 30))
+                else:  # sender alone: the bus-send share of e2e and naive (a receiver queue, nobody reading)
+                    while sender.is_alive():
+                        await asyncio.sleep(0.001)
                 sender.join(30)
         stop.set()
-        if variant == "naive":
+        if variant in ("sender", "ticks"):
+            drain(self.dummy_rx)
+            published = 0
+        elif variant == "naive":
             published = self.naive.puts - puts0
         else:
             published = b.counters.poses - poses0
@@ -270,7 +282,7 @@ class Bench:
             if got < n:
                 raise RuntimeError(f"{variant}: the bridge saw {got} of {n} frames")
         bad = sum(b.counters.bad_frames.values()) - bad0
-        if variant != "naive" and bad:
+        if variant in ("direct", "e2e") and bad:
             raise RuntimeError(f"{variant}: {bad} bad frames: {dict(b.counters.bad_frames)}")
         return {"frames_per_s": n / clk.wall, "cpu_us_per_frame": clk.process / n * 1e6,
                 "loop_cpu_us_per_frame": clk.thread / n * 1e6, "cpu_pct": 100.0 * clk.process / clk.wall,
@@ -307,11 +319,22 @@ class Bench:
                 if v != "naive":
                     rep.figure(f"{c}.{mode}.{v}.loop_cpu_per_frame", r["loop_cpu_us_per_frame"], "us", **extra,
                                note="loop thread only")
+            for v in ("sender", "ticks"):
+                if f"{mode}.{v}" in results:
+                    rep.figure(f"{c}.{mode}.baseline.{v}.cpu_per_frame", results[f"{mode}.{v}"]["cpu_us_per_frame"],
+                               "us", **common_extra, mode=mode,
+                               note={"sender": "sender thread + virtual-bus send alone (in e2e and naive)",
+                                     "ticks": "the paced 1 kHz loop alone, delivering nothing"}[v])
+            naive_cpu = results[f"{mode}.naive"]["cpu_us_per_frame"]
             for v in ("direct", "e2e"):
-                ratio = [n / b for n, b in zip(results[f"{mode}.naive"]["cpu_us_per_frame"],
-                                               results[f"{mode}.{v}"]["cpu_us_per_frame"], strict=True)]
+                ratio = [n / b for n, b in zip(naive_cpu, results[f"{mode}.{v}"]["cpu_us_per_frame"], strict=True)]
                 rep.figure(f"{c}.{mode}.ratio.naive_over_{v}", ratio, "x", **common_extra, mode=mode,
                            note="CPU per frame, same run; target >= 4")
+            snd = results[f"{mode}.sender"]["cpu_us_per_frame"]
+            ratio = [(n - s) / max(1e-9, e - s) for n, e, s in
+                     zip(naive_cpu, results[f"{mode}.e2e"]["cpu_us_per_frame"], snd, strict=True)]
+            rep.figure(f"{c}.{mode}.ratio.naive_over_e2e.minus_sender", ratio, "x", **common_extra, mode=mode,
+                       note="both minus the shared sender-thread cost")
         sent_bridge = sum(sum(results[f"{m}.{v}"]["published"]) for m in ("max", "paced") for v in ("direct", "e2e"))
         sent_naive = sum(sum(results[f"{m}.naive"]["published"]) for m in ("max", "paced"))
         if self.cfg.control.publish_rate is None:  # else poses are published at that rate, not per step
@@ -327,23 +350,26 @@ class Bench:
 
 
 def spaced_cost(fn, n: int, gap_s: float = 1e-3) -> tuple[float, float]:
-    """(this thread's, the whole process's) CPU µs per call of fn() when calls come ``gap_s`` apart, as in the
-    bridge at a realistic load (a tight loop lets Zenoh batch and hides the per-put wake-up and send cost)."""
+    """(caller-thread, other-threads) CPU µs per call of fn() when calls come ``gap_s`` apart, as in the bridge
+    at a realistic load (a tight loop lets Zenoh batch and hides the per-put wake-up and send cost).
+    Caller: this thread's CPU around each call. Others: the process's CPU outside this thread (Zenoh's
+    threads) during the loop, minus the same over a loop of the gaps alone."""
+    tt = time.thread_time
 
-    def gap() -> None:
-        time.sleep(gap_s)
-
-    def run(with_fn: bool) -> tuple[float, float]:
-        t, p = time.thread_time(), time.process_time()
+    def others(with_fn: bool) -> tuple[float, float]:
+        own = 0.0
+        p0, t0 = time.process_time(), tt()
         for _ in range(n):
             if with_fn:
+                a = tt()
                 fn()
-            gap()
-        return time.thread_time() - t, time.process_time() - p
+                own += tt() - a
+            time.sleep(gap_s)
+        return (time.process_time() - p0) - (tt() - t0), own
 
-    base_t, base_p = run(False)
-    t, p = run(True)
-    return (t - base_t) / n * 1e6, (p - base_p) / n * 1e6
+    base, _ = others(False)
+    rest, own = others(True)
+    return own / n * 1e6, max(0.0, rest - base) / n * 1e6
 
 
 def timeit(fn, n: int) -> float:
@@ -379,9 +405,9 @@ def step_costs(bridge, est, steps, m: int, integration) -> dict[str, float]:
     puts = {"put_pose": lambda: zio.pose.put(pj), "put_odom": lambda: zio.odom.put(cdr)}
     for label, fn in puts.items():
         out[label] = timeit(fn, m)
-        thread_us, process_us = spaced_cost(fn, max(50, m // 10))
-        out[f"{label}_1ms_apart.thread"] = thread_us
-        out[f"{label}_1ms_apart.process"] = process_us
+        caller_us, zenoh_us = spaced_cost(fn, max(50, m // 10))
+        out[f"{label}_1ms_apart.caller"] = caller_us
+        out[f"{label}_1ms_apart.zenoh_threads"] = zenoh_us
     return out
 
 
@@ -482,6 +508,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--breakdown-sets", type=int, default=None)
     p.add_argument("--profile-top", type=int, default=12)
     args = p.parse_args(argv)
+    common.limit_blas_threads(args.blas_threads or None)
     args.configs = [c for c in args.configs.split(",") if c]
     if args.quick:
         args.configs = args.configs[:1]

@@ -93,11 +93,12 @@ def bench_drive(name: str, args, rep: Reporter) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = common.base_parser(__doc__.splitlines()[0])
+    p = common.base_parser(__doc__.splitlines()[0], blas_threads=1)
     p.add_argument("--drives", default=",".join(DRIVES))
     p.add_argument("--scalar-samples", type=int, default=None)
     p.add_argument("--vector-samples", type=int, default=None)
     args = p.parse_args(argv)
+    common.limit_blas_threads(args.blas_threads or None)
     if args.quick:
         args.runs = args.runs or 1
         args.scalar_samples = args.scalar_samples or 300

@@ -39,6 +39,30 @@ def report(rep: Reporter, name: str, lat: list[float], extra: dict, note: str = 
                    p99_9=st.get("p99.9"), mean=st.get("mean"), min=st.get("min"), note=note if key == "p99" else "")
 
 
+class JitterProbe:
+    """A thread that sleeps 1 ms at a time and records how late it wakes: the machine's own scheduling noise
+    (other jobs, the GIL, the hypervisor), measured during a latency run to tell the bridge's tail from it."""
+
+    def __init__(self) -> None:
+        self.late: list[float] = []
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self.run, daemon=True)
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            t = time.perf_counter()
+            time.sleep(0.001)
+            self.late.append(time.perf_counter() - t - 0.001)
+
+    def __enter__(self) -> JitterProbe:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        self.thread.join(2)
+
+
 async def pose_latency(args, rep: Reporter) -> None:
     import can
 
@@ -76,7 +100,7 @@ async def pose_latency(args, rep: Reporter) -> None:
                 await asyncio.sleep(0.1)
                 await peer.ask("r")
                 poses0 = bridge.counters.poses
-                with common.CpuClock() as clk:
+                with common.CpuClock() as clk, JitterProbe() as probe:
                     await asyncio.to_thread(send, args.samples)
                     await asyncio.sleep(0.3)
                 samples = (await peer.ask("r"))["samples"]
@@ -89,6 +113,8 @@ async def pose_latency(args, rep: Reporter) -> None:
                  "published": published, "received": len(samples), "cpu_pct": round(100 * clk.process / clk.wall, 1)}
         report(rep, f"pose.every_{interval * 1e3:g}ms", lat, extra,
                note="frame sent → pose in another process")
+        report(rep, f"pose.every_{interval * 1e3:g}ms.machine_jitter", probe.late, extra,
+               note="how late a 1 ms sleep of another thread woke meanwhile")
 
 
 async def cmd_latency(args, rep: Reporter) -> None:
@@ -199,6 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pose-intervals", default=None, help="seconds between encoder sets (default 0.005,0.001)")
     p.add_argument("--control-rates", default=None, help="bridge control_rate values [Hz] (default 50,1000)")
     args = p.parse_args(argv)
+    common.limit_blas_threads(args.blas_threads or None)
     if args.quick:
         args.samples = args.samples or 20
         args.pose_intervals = args.pose_intervals or "0.002"

@@ -190,6 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bus-rate", type=float, default=8000.0, help="frames/s on the bus, all ids")
     p.add_argument("--rss-interval", type=float, default=None, help="seconds between RSS samples")
     args = p.parse_args(argv)
+    common.limit_blas_threads(args.blas_threads or None)
     if args.quick:
         args.minutes = args.minutes or 0.03
         args.rss_interval = args.rss_interval or 0.5
