@@ -160,6 +160,12 @@ def _finite(value: float) -> float | None:
 def encode_pose_json(stamp: float, seq: int, x: float, y: float, theta: float,
                      vx: float, vy: float, wz: float) -> bytes:
     """``{"stamp":s,"seq":n,"x":…,"y":…,"theta":…,"vx":…,"vy":…,"wz":…}`` (non-finite → null)."""
+    isfinite = math.isfinite
+    if isfinite(stamp) and isfinite(x) and isfinite(y) and isfinite(theta) and isfinite(vx) and isfinite(vy) \
+            and isfinite(wz):
+        # per-pose path: the same text json.dumps writes (floats by repr), a third of its cost
+        return (f'{{"stamp":{float(stamp)!r},"seq":{int(seq)},"x":{float(x)!r},"y":{float(y)!r},'
+                f'"theta":{float(theta)!r},"vx":{float(vx)!r},"vy":{float(vy)!r},"wz":{float(wz)!r}}}').encode()
     return json.dumps(
         {"stamp": _finite(stamp), "seq": int(seq), "x": _finite(x), "y": _finite(y), "theta": _finite(theta),
          "vx": _finite(vx), "vy": _finite(vy), "wz": _finite(wz)},

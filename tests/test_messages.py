@@ -353,3 +353,13 @@ def test_estop_never_raises_and_rarely_clears(payload, encoding):
     action = decode_estop(payload, encoding)
     if action is EstopAction.CLEAR:
         assert json.loads(payload) == {"clear": True}
+
+
+@given(st.tuples(*[st.floats(allow_nan=True, allow_infinity=True)] * 7), st.integers(0, 2**40))
+def test_pose_json_fast_path_writes_what_json_dumps_writes(v, seq):
+    import math as _m
+
+    out = encode_pose_json(v[0], seq, *v[1:])
+    expected = {"stamp": v[0], "seq": seq, "x": v[1], "y": v[2], "theta": v[3], "vx": v[4], "vy": v[5], "wz": v[6]}
+    expected = {k: (None if isinstance(x, float) and not _m.isfinite(x) else x) for k, x in expected.items()}
+    assert out == json.dumps(expected, separators=(",", ":")).encode()
