@@ -78,6 +78,7 @@ class TrackingCheck:
         self.acceleration = acceleration
         self._since: list[float | None] = [None] * len(names)
         self._expected = [0.0] * len(names)
+        self._flagged: list[SlipFlag | None] = [None] * len(names)
         self._last: float | None = None
 
     def update(self, now: float, commanded, measured) -> list[SlipFlag]:
@@ -97,21 +98,28 @@ class TrackingCheck:
             exp[i] += step if d > step else (-step if d < -step else d)
             err = measured[i] - exp[i]
             if -tol <= err <= tol:
-                self._since[i] = None
+                self._since[i] = self._flagged[i] = None
                 continue
             since = self._since[i]
             if since is None:
                 self._since[i] = since = now
             if now - since >= self.window:
+                prev = self._flagged[i]
+                if prev is not None:  # still flagged: keep the flag (formatting it anew costs µs every step)
+                    flags.append(prev)
+                    continue
                 name = self.names[i]
                 kind = "spinning faster than commanded (slip)" if abs(measured[i]) > abs(exp[i]) \
                     else "slower than commanded (stall or locked)"
-                flags.append(SlipFlag("tracking", name, float(err),
-                                      f"wheel '{name}' {kind}: {measured[i]:.2f} vs {exp[i]:.2f} rad/s "
-                                      f"for {now - since:.2f} s"))
+                flag = SlipFlag("tracking", name, float(err),
+                                f"wheel '{name}' {kind}: {measured[i]:.2f} vs {exp[i]:.2f} rad/s "
+                                f"for {now - since:.2f} s")
+                self._flagged[i] = flag
+                flags.append(flag)
         return flags
 
     def reset(self) -> None:
         self._since = [None] * len(self.names)
         self._expected = [0.0] * len(self.names)
+        self._flagged = [None] * len(self.names)
         self._last = None
