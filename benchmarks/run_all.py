@@ -1,6 +1,6 @@
 """Run every benchmark in sequence (``make bench``), each in its own process, and collect the JSON lines.
 
-    .venv/bin/python benchmarks/run_all.py                   # defaults: ~12–15 min, soak 2 min
+    .venv/bin/python benchmarks/run_all.py                   # defaults: ~10 min, soak 2 min
     .venv/bin/python benchmarks/run_all.py --soak-minutes 10 # the full soak
     .venv/bin/python benchmarks/run_all.py --quick           # seconds: every benchmark in its tiny mode
     .venv/bin/python benchmarks/run_all.py --only ingest,latency
