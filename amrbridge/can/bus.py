@@ -5,7 +5,8 @@ Two read paths, one contract (``on_frames(batch)`` runs on the event loop with a
 - a bus with a file descriptor (SocketCAN): ``loop.add_reader`` on it; each wake-up drains the socket with
   ``recv(timeout=0)`` until it is empty. No thread, no queue: the kernel's socket buffer is the only one.
 - any other bus (python-can's ``virtual``, vendor drivers): one reader thread blocks in ``recv``, drains
-  what is ready and hands the batch over with ``call_soon_threadsafe`` — one loop wake-up per batch.
+  what is ready and hands it over with ``call_soon_threadsafe``; batches that arrive while one is still
+  waiting for the loop are merged into it, so a busy loop is woken once, not once per batch.
 
 python-can's Notifier would give one callback per frame and AsyncBufferedReader an unbounded queue;
 this reader batches instead (see benchmarks/ for the comparison).
@@ -100,6 +101,9 @@ class FrameReader:
         self._fd: int | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._pending: list[can.Message] = []
+        self._scheduled = False
         self.mode = "none"
 
     def start(self) -> None:
@@ -149,13 +153,24 @@ class FrameReader:
                     if msg is None:
                         break
                     batch.append(msg)
-                call(self._on_frames, batch)
+                with self._lock:  # merge into the batch already on its way: one loop wake-up, not one each
+                    self._pending.extend(batch)
+                    if self._scheduled:
+                        continue
+                    self._scheduled = True
+                call(self._deliver)
         except (can.CanError, OSError, ValueError) as exc:
             if not self._stop.is_set():
                 with contextlib.suppress(RuntimeError):  # loop already closed
                     call(self._on_error, exc)
         except RuntimeError:  # loop closed under us during shutdown
             pass
+
+    def _deliver(self) -> None:
+        with self._lock:
+            batch, self._pending, self._scheduled = self._pending, [], False
+        if batch:
+            self._on_frames(batch)
 
     def _remove_fd(self) -> None:
         if self._fd is not None and self._loop is not None:
