@@ -92,8 +92,9 @@ async def test_separate_process_drives_the_robot_and_it_stops(port):
     # and the wheels need ~0.1 s to reach speed)
     moved = res["at_stop"]["x"] - res["start"]["x"]
     assert 0.75 < moved < 1.1, res
-    # commands stopped → zero within cmd_vel_timeout + a control period; the wheels run down in ~0.1 s
-    assert res["final"]["x"] - res["at_stop"]["x"] < 0.2, res
+    # commands stopped → zero within cmd_vel_timeout (0.2 s) + a control period, the wheels run down in
+    # ~0.25 s (20 rad/s² from 5 rad/s): ~0.17 m at 0.5 m/s; generous for a loaded machine (pose stream lag)
+    assert res["final"]["x"] - res["at_stop"]["x"] < 0.35, res
     assert abs(res["final"]["vx"]) < 0.02 and abs(res["final"]["y"]) < 0.01
     assert res["poses"] > 100  # one pose per complete set of feedback (100 Hz here)
     # the ROS 2 odometry decodes with rosbags and carries the same pose
