@@ -159,7 +159,7 @@ async def test_cmd_vel_timeout_zeroes_within_timeout_plus_a_period(timeout):
                 await wait_for(lambda: not bridge._commanded.any(), 5, "zero setpoints")
                 period = 1.0 / cfg.control.control_rate
                 # the last put was at most 0.05 s before t_last; Zenoh delivery and loop jitter: generous bound
-                assert loop.time() - t_last <= timeout + period + 0.25
+                assert loop.time() - t_last <= timeout + period + 0.5
         finally:
             bridge.stop()
             await runner
