@@ -81,6 +81,7 @@ class Estimator:
                           if w.measured and w.type not in (WheelType.CASTOR, WheelType.SPHERICAL)]
         self._steer = [i for i, w in enumerate(model.wheels) if w.type is WheelType.STEERABLE]
         self._steering = model.default_steering()
+        self._steering_at_step = self._steering.copy()  # headings at the previous step
         self._missing = len(self._measured)
         self._is_measured = [False] * model.n_wheels
         for i in self._measured:
@@ -173,6 +174,8 @@ class Estimator:
         k = self._steer_slot[wheel]
         if k >= 0:
             self._steering[k] = heading
+            if self._last_step_stamp is None or self.seq == 0:  # before the first step: nothing to average
+                self._steering_at_step[k] = heading
 
     def rebaseline(self) -> None:
         """After a reconnect: forget counters and pending travel so odometry resumes without a jump."""
@@ -188,6 +191,7 @@ class Estimator:
         self._set_stamp = -math.inf
         self._baselined = 0
         self._baseline_stamp = -math.inf
+        self._steering_at_step = self._steering.copy()
 
     # ------------------------------------------------------------------ step
     def _step(self) -> OdometryStep | None:
@@ -210,7 +214,12 @@ class Estimator:
             vx, vy, wz, residual = self.model.forward_fixed(speeds)
             wheel_res, raw = None, residual
         else:
-            steering = self._steering if self._steer else None
+            steering = None
+            if self._steer:
+                # the wheels turned during the step: use the mid-step heading (wrap-aware), not the latest
+                prev, cur = self._steering_at_step, self._steering
+                steering = prev + 0.5 * np.remainder(cur - prev + math.pi, 2 * math.pi) - 0.5 * math.pi
+                self._steering_at_step = cur.copy()
             fk = self.model.forward(speeds, steering, weights=self.weights)
             vx, vy, wz = float(fk.twist[0]), float(fk.twist[1]), float(fk.twist[2])
             residual, wheel_res = fk.residual, fk.wheel_residuals

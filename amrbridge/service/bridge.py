@@ -263,8 +263,10 @@ class Bridge:
         if zio is None:
             return
         p, t = step.pose, step.twist
-        zio.pose.put(messages.encode_pose_json(step.stamp, step.seq, p.x, p.y, p.theta, t.vx, t.vy, t.wz))
-        zio.odom.put(self._odom_encoder.encode(step.stamp, p.x, p.y, p.theta, t.vx, t.vy, t.wz))
+        if zio.pose_matched:
+            zio.pose.put(messages.encode_pose_json(step.stamp, step.seq, p.x, p.y, p.theta, t.vx, t.vy, t.wz))
+        if zio.odom_matched:  # the CDR encode is ~5 µs: skip it while nobody listens
+            zio.odom.put(self._odom_encoder.encode(step.stamp, p.x, p.y, p.theta, t.vx, t.vy, t.wz))
 
     def _slip_checks(self, step: OdometryStep) -> None:
         """Checks 3 (residual) and 4 (commanded vs measured) on every odometry step."""

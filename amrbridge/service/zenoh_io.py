@@ -37,6 +37,9 @@ class ZenohEndpoints:
         self._declared: list[Any] = []
         self.pose: Any = None
         self.odom: Any = None
+        # whether anyone subscribes (Zenoh matching status): a pose nobody reads is not encoded at all
+        self.pose_matched = False
+        self.odom_matched = False
         self.wheels: Any = None
         self.status: Any = None
 
@@ -52,6 +55,11 @@ class ZenohEndpoints:
         self.odom = self._keep(s.declare_publisher(self.key("odom"), encoding=zenoh.Encoding.APPLICATION_CDR))
         self.wheels = self._keep(s.declare_publisher(self.key("wheels"), encoding=json_enc))
         self.status = self._keep(s.declare_publisher(self.key("status"), encoding=json_enc))
+        for name, pub in (("pose_matched", self.pose), ("odom_matched", self.odom)):
+            def on_match(status: Any, name: str = name) -> None:  # Zenoh thread: one attribute store
+                setattr(self, name, bool(status.matching))
+            self._keep(pub.declare_matching_listener(on_match))
+            setattr(self, name, bool(pub.matching_status.matching))
 
         def sample_cb(handler: Callable[[bytes, str, bool], None]) -> Callable[[zenoh.Sample], None]:
             def cb(sample: zenoh.Sample) -> None:  # Zenoh thread: copy and hand over only
