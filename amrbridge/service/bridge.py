@@ -540,13 +540,15 @@ class Bridge:
                 self._zio.status.put(messages.encode_json(self.status_dict()))
                 self._zio.wheels.put(messages.encode_json(self.wheels_dict()))
             now = time.monotonic()
-            if self.status_line is not None and now - last_line >= 1.0:
+            if now - last_line >= 1.0:  # once a second: the console line and systemd's STATUS=
                 rate = (self.counters.frames - last_frames) / (now - last_line)
                 last_line, last_frames = now, self.counters.frames
                 p = self.estimator.pose
-                self.status_line(f"pose x={p.x:+.3f} m y={p.y:+.3f} m θ={p.theta:+.3f} rad | "
-                                 f"{rate:.0f} frames/s | {self.state.value}"
-                                 + (f" | {self.last_error}" if self.state is State.FAULT else ""))
+                line = (f"pose x={p.x:+.3f} m y={p.y:+.3f} m θ={p.theta:+.3f} rad | {rate:.0f} frames/s | "
+                        f"{self.state.value}" + (f" | {self.last_error}" if self.state is State.FAULT else ""))
+                self.notifier.status(line)
+                if self.status_line is not None:
+                    self.status_line(line)
 
     async def _watchdog_loop(self) -> None:
         interval = self.notifier.watchdog_interval()

@@ -158,31 +158,45 @@ def open_client(port: int, timeout: float) -> PoseClient:
             time.sleep(0.5)
 
 
+def start_sim_and_bridge(yaml_path: Path, can_receivers) -> tuple[subprocess.Popen, subprocess.Popen]:
+    """`amrbridge sim` then `amrbridge run` on vcan0, each waited for until its socket is bound."""
+    before = can_receivers()
+    # a generous drive watchdog: the emulated VM stalls for tens of ms at times, longer than amr_drive's 50 ms
+    sim = start(["sim", "--config", str(yaml_path), "--watchdog", "0.5"])
+    try:
+        can_receivers.wait_above(before, timeout=SLOW, proc=sim)
+        before = can_receivers()
+        bridge = start(["run", "--config", str(yaml_path), "-q"])
+        can_receivers.wait_above(before, timeout=SLOW, proc=bridge)
+    except BaseException:
+        stop(sim)
+        raise
+    return sim, bridge
+
+
+def drive_forward(client: PoseClient, bridge: subprocess.Popen, distance: float, x0: float = 0.0) -> None:
+    """Publish vx = 0.3 m/s until the pose is ``distance`` beyond ``x0``, however slow the VM is."""
+    end = time.monotonic() + SLOW
+    while client.poses[-1]["x"] - x0 < distance:
+        if time.monotonic() > end or bridge.poll() is not None:
+            pytest.fail(f"the robot did not move {distance} m: {client.poses[-1]}")
+        client.pub.put(json.dumps({"vx": 0.3, "vy": 0.0, "wz": 0.0}))
+        time.sleep(0.05)
+
+
 def test_bridge_and_simulator_processes_and_zero_setpoints_on_sigterm(tmp_path, candump, can_receivers):
     cfg = load_config(VCAN_CFG)
     proto = compile_protocol(cfg.protocol)
     port = free_port()
     yaml_path = robot_yaml(tmp_path, port)
     setpoints = candump("101:7FF", "102:7FF")
-    before = can_receivers()
-    # a generous drive watchdog: the emulated VM stalls for tens of ms at times, longer than amr_drive's 50 ms
-    sim = start(["sim", "--config", str(yaml_path), "--watchdog", "0.5"])
-    bridge = None
+    sim, bridge = start_sim_and_bridge(yaml_path, can_receivers)
     client = None
     try:
-        can_receivers.wait_above(before, timeout=SLOW, proc=sim)
-        before = can_receivers()
-        bridge = start(["run", "--config", str(yaml_path), "-q"])
-        can_receivers.wait_above(before, timeout=SLOW, proc=bridge)
         client = open_client(port, SLOW)
         wait_until(lambda: bool(client.poses), SLOW, "the first pose", bridge)
         x0 = client.poses[-1]["x"]
-        end = time.monotonic() + SLOW
-        while client.poses[-1]["x"] - x0 < 0.3:  # drive 0.3 m forward, however slow the VM is
-            if time.monotonic() > end or bridge.poll() is not None:
-                pytest.fail(f"the robot did not move 0.3 m: {client.poses[-1]}")
-            client.pub.put(json.dumps({"vx": 0.3, "vy": 0.0, "wz": 0.0}))
-            time.sleep(0.05)
+        drive_forward(client, bridge, 0.3, x0)
         moved = client.poses[-1]["x"] - x0
         assert abs(client.poses[-1]["y"]) < 0.01 and abs(client.poses[-1]["theta"]) < 0.01  # straight ahead
         driving = [proto.decode_setpoint(can.Message(arbitration_id=f.arbitration_id, data=f.data,
@@ -215,22 +229,12 @@ def test_interface_down_and_up_faults_then_resumes_without_a_jump(tmp_path, can_
     when the interface comes back odometry resumes from where it was."""
     port = free_port()
     yaml_path = robot_yaml(tmp_path, port)
-    before = can_receivers()
-    sim = start(["sim", "--config", str(yaml_path), "--watchdog", "0.5"])
-    bridge = client = None
+    sim, bridge = start_sim_and_bridge(yaml_path, can_receivers)
+    client = None
     try:
-        can_receivers.wait_above(before, timeout=SLOW, proc=sim)
-        before = can_receivers()
-        bridge = start(["run", "--config", str(yaml_path), "-q"])
-        can_receivers.wait_above(before, timeout=SLOW, proc=bridge)
         client = open_client(port, SLOW)
         wait_until(lambda: bool(client.poses), SLOW, "the first pose", bridge)
-        end = time.monotonic() + SLOW
-        while client.poses[-1]["x"] < 0.1:  # move a little so that a jump would show
-            if time.monotonic() > end:
-                pytest.fail("no motion")
-            client.pub.put(json.dumps({"vx": 0.3, "vy": 0.0, "wz": 0.0}))
-            time.sleep(0.05)
+        drive_forward(client, bridge, 0.1)  # move a little so that a jump would show
         time.sleep(1.0)  # let the robot come to rest (cmd_vel_timeout 0.3 s)
         x_rest = client.poses[-1]["x"]
         n = len(client.poses)
