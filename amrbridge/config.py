@@ -69,6 +69,9 @@ class ControlSection:
                                       rule="gt0")
     cmd_vel_timeout: float = spec(0.5, unit="s", doc="zero setpoints when no command for this long; 0 = off",
                                   rule="ge0")
+    immediate_commands: bool = spec(True, doc="act on a fresh valid cmd_vel at once (at most once between two "
+                                              "control ticks) instead of at the next tick; not while a jerk "
+                                              "limit is set (its second difference assumes equal steps)")
     feedback_timeout: float = spec(0.25, unit="s", doc="fault when a wheel's feedback is older", rule="gt0")
     heartbeat_rate: float = spec(10.0, unit="Hz", doc="host heartbeat frames per second", rule="gt0")
     heartbeat_timeout: float = spec(0.5, unit="s", doc="fault when the firmware heartbeat is older",

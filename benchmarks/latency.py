@@ -10,8 +10,9 @@ setpoint frame on the bus. p50 / p99 / max over ~1000 samples each.
 - ``cmd``: a separate process puts cmd_vel (a new vx each time, at random phase); the bridge runs with its
   simulator; a second virtual-bus object on the same channel in the bridge's process records the setpoint
   frames (python-can stamps them as the bridge sends). Latency = stamp of the first setpoint frame carrying
-  the new speed − the put time. The control loop sends setpoints once per control period, so this is the
-  transport + the wait for the next tick: measured at the configured 50 Hz and at 1 kHz.
+  the new speed − the put time. With ``control.immediate_commands`` (the default) a fresh command is acted
+  on at once, so this is the transport; ``….tick_only`` measures the same with it off (the command waits for
+  the next control tick: ~period/2 median). At the configured 50 Hz and at 1 kHz.
 python-can virtual channels live in one process, hence the in-process bus sender / observer; the Zenoh side is
 always a separate process. One clock (``time.time()``) for all.
 """
@@ -131,8 +132,10 @@ async def cmd_latency(args, rep: Reporter) -> None:
     peer_mod = importlib.util.module_from_spec(spec)
     assert spec.loader is not None
     spec.loader.exec_module(peer_mod)
-    for rate in args.control_rates:
-        cfg = common.bench_config(args.config, control_rate=float(rate))
+    runs = [(rate, True) for rate in args.control_rates]
+    runs += [(rate, False) for rate in args.control_rates if rate < 500]  # the tick-only path, for comparison
+    for rate, immediate in runs:
+        cfg = common.bench_config(args.config, control_rate=float(rate), immediate_commands=immediate)
         # no limits / ramps in the presets: a command maps to its setpoints at once
         cfg = dataclasses.replace(cfg)
         model = cfg.drive.model
@@ -207,8 +210,12 @@ async def cmd_latency(args, rep: Reporter) -> None:
         extra = {"config": args.config, "control_rate_hz": rate, "sent": len(sent), "matched": len(lat),
                  "missed": missed, "interval_ms": round(interval * 1e3, 2),
                  "cpu_pct": round(100 * clk.process / clk.wall, 1)}
-        report(rep, f"cmd.control_{rate:g}hz", lat, extra,
-               note=f"includes the wait for the next control tick (period {period * 1e3:g} ms)")
+        if immediate:
+            report(rep, f"cmd.control_{rate:g}hz", lat, extra,
+                   note=f"immediate_commands: at once, at most once per tick (period {period * 1e3:g} ms)")
+        else:
+            report(rep, f"cmd.control_{rate:g}hz.tick_only", lat, extra,
+                   note=f"immediate_commands off: waits for the next tick (period {period * 1e3:g} ms)")
 
 
 async def amain(args) -> None:

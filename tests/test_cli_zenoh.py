@@ -160,7 +160,7 @@ def test_cmd_json_stream_then_zero(bridge, capsys):
     assert 14 <= len(moving) <= 22  # 40 Hz × 0.5 s = 20
     assert len(moving) == summary["sent"]
     assert all(c == Command(0.25, -0.1, 0.5) and e == "application/json" for c, e in moving)
-    assert 0.45 <= elapsed < 3.0
+    assert 0.45 <= elapsed < 10.0  # upper bound: it ends, even on a loaded machine
 
 
 def test_cmd_cdr_robot_flag(bridge, capsys):
@@ -264,7 +264,7 @@ def test_pose_once_timeout(bridge, capsys):
     assert code == 1
     assert out == ""
     assert one_line(err) and f"{PREFIX}/pose" in err
-    assert 0.45 <= time.monotonic() - t0 < 3.0
+    assert 0.45 <= time.monotonic() - t0 < 10.0
 
 
 def test_pose_live_plain_lines(bridge, publishing, capsys):

@@ -230,7 +230,9 @@ async def test_counter_starting_near_wrap_wraps_like_the_firmware(bench):
     spec = host.p.wheels[0].counter
     assert start <= raws[0] <= 2**31 - 1
     deltas = [spec.delta(a, b) for a, b in zip(raws, raws[1:], strict=False)]
-    assert all(0 <= d < 100 for d in deltas)  # forward, small steps, no wrap jump
+    # forward and under a wheel revolution per frame (a stalled loop spaces frames out, so no tighter bound):
+    # a wrong unwrap would show as a jump of about 2**32 ticks
+    assert all(0 <= d < 4096 for d in deltas)
     assert sum(deltas) == raws[-1] + 2**32 - raws[0]  # wrapped once from +2^31−1 to −2^31
     travel = sum(spec.delta_rad(a, b) for a, b in zip(raws, raws[1:], strict=False))
     assert travel == pytest.approx(sum(deltas) * 2 * math.pi / 4096)

@@ -92,6 +92,12 @@ class Bridge:
         self._hb_counter = 0
         self._cmd: messages.Command | None = None
         self._cmd_time = -math.inf
+        # a fresh command wakes the control loop early, unless a jerk limit needs equal steps
+        lim = config.limits
+        jerk = any(a.max_jerk is not None or a.min_jerk is not None
+                   for a in (lim.linear.x, lim.linear.y, lim.angular.z))
+        self._immediate = config.control.immediate_commands and not jerk
+        self._wake = asyncio.Event()
         self._estop = False
         self._control_beat = time.monotonic()
         self._pose_pub_step: OdometryStep | None = None
@@ -358,6 +364,8 @@ class Bridge:
             return
         self.counters.commands += 1
         self._cmd, self._cmd_time = cmd, t
+        if self._immediate and self.state is State.RUNNING and not self._estop:
+            self._wake.set()
 
     def _on_estop_sample(self, payload: bytes, encoding: str, delete: bool) -> None:
         action = messages.EstopAction.ENGAGE if delete else messages.decode_estop(payload, encoding)
@@ -479,9 +487,14 @@ class Bridge:
         timeout = self.config.control.cmd_vel_timeout
         protocol = self.protocol
         assert protocol is not None
-        next_t = time.monotonic()
+        next_t = last_step = time.monotonic()
+        early = False  # this step was woken by a fresh command, between two ticks
         while True:
             now = time.monotonic()
+            # the limiters get the time since the last step (an early step makes two short ones), capped at
+            # one period so a stalled loop does not earn a bigger jump
+            dt = min(max(now - last_step, 1e-4), period)
+            last_step = now
             self._control_beat = now
             self._check_faults(now)
             cmd = self._cmd
@@ -492,19 +505,34 @@ class Bridge:
             elif self.state is not State.RUNNING or cmd is None:
                 self._send_zero()
             else:
-                out = self.gate.step(np.array([cmd.vx, cmd.vy, cmd.wz]), period, flagged=self._flagged_actions())
+                out = self.gate.step(np.array([cmd.vx, cmd.vy, cmd.wz]), dt, flagged=self._flagged_actions())
                 self._last_notes = out.notes
                 if out.refused is not None:
                     self.counters.refused_commands[out.refused.split(":")[0]] += 1
                     self.last_error = f"command refused: {out.refused}"
                     self._cmd = None
                 self._send_setpoints(out.wheel_speeds, out.steering)
-            next_t += period
+            if not early:
+                next_t += period
             delay = next_t - time.monotonic()
             if delay < -period:  # overrun by more than a period: re-phase instead of bursting
                 next_t = time.monotonic()
                 delay = 0.0
-            await asyncio.sleep(max(0.0, delay))
+            early = await self._wait_tick(max(0.0, delay), allow_wake=not early)
+
+    async def _wait_tick(self, delay: float, *, allow_wake: bool) -> bool:
+        """Sleep until the next tick; True if a fresh command woke the loop first (at most once per tick,
+        so a command burst does not turn into a setpoint burst)."""
+        if not (self._immediate and allow_wake):
+            await asyncio.sleep(delay)
+            return False
+        self._wake.clear()
+        try:
+            async with asyncio.timeout(delay):
+                await self._wake.wait()
+        except TimeoutError:
+            return False
+        return True
 
     async def _heartbeat_loop(self) -> None:
         protocol = self.protocol

@@ -1,0 +1,138 @@
+"""A fresh cmd_vel is acted on at once, not at the next control tick (``control.immediate_commands``).
+
+The control rate is set to 0.5 Hz (a tick every 2 s) so "at once" and "at the next tick" are seconds apart:
+the bounds below hold on a loaded machine. The setpoint frames are watched on the bus by a second
+virtual-bus object, stamped on arrival.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import threading
+import time
+
+import can
+import pytest
+
+from amrbridge import Bridge
+from amrbridge.can.protocol import FrameError
+from amrbridge.safety.limits import AxisLimits
+from amrbridge.service import State
+from tests.helpers import free_port, test_config
+from tests.test_bridge_e2e import Client, wait_for
+
+PERIOD = 2.0  # s: control_rate 0.5 Hz
+
+
+def slow_config(port: int, **control):
+    cfg = test_config(port=port, control_rate=1.0 / PERIOD, cmd_vel_timeout=0.0, **control)
+    # the simulated drives must not time out between two setpoints 2 s apart
+    return dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, watchdog=30.0))
+
+
+class Watch:
+    """Wheel 0's setpoint frames on the bridge's channel: (monotonic arrival time, speed [rad/s])."""
+
+    def __init__(self, bridge: Bridge) -> None:
+        self.protocol = bridge.protocol
+        self.bus = can.Bus(interface="virtual", channel=bridge.config.can.channel)
+        self.frames: list[tuple[float, float]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            m = self.bus.recv(0.05)
+            if m is None:
+                continue
+            try:
+                wheel, speed, _ = self.protocol.decode_setpoint(m)
+            except FrameError:
+                continue  # feedback, heartbeats: not a setpoint
+            if wheel == 0 and speed is not None:
+                self.frames.append((time.monotonic(), speed))
+
+    def after(self, t: float) -> list[tuple[float, float]]:
+        return [f for f in list(self.frames) if f[0] > t]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        self.bus.shutdown()
+
+
+async def running(cfg):
+    bridge = Bridge(cfg, simulate=True)
+    await bridge.__aenter__()
+    runner = asyncio.create_task(bridge.run())
+    await wait_for(lambda: bridge.state is State.RUNNING, 20, "running")
+    return bridge, runner
+
+
+async def just_after_a_tick(watch: Watch) -> float:
+    """Wait for a control tick's setpoint frame; returns its arrival time."""
+    t0 = time.monotonic()
+    await wait_for(lambda: watch.after(t0), 3 * PERIOD + 10, "a control tick's setpoint")
+    return watch.after(t0)[0][0]
+
+
+async def test_fresh_command_goes_out_at_once_and_a_burst_waits_for_the_tick():
+    port = free_port()
+    bridge, runner = await running(slow_config(port))
+    watch, client = Watch(bridge), Client(port, bridge.config.key_prefix)
+    try:
+        assert bridge._immediate
+        tick = await just_after_a_tick(watch)
+        t_put = time.monotonic()
+        client.cmd.put(json.dumps({"vx": 0.2, "vy": 0.0, "wz": 0.0}))
+        await wait_for(lambda: any(s > 0 for _, s in watch.after(t_put)), 10, "a moving setpoint")
+        t_early, speed = next(f for f in watch.after(t_put) if f[1] > 0)
+        # the next tick is ~PERIOD after `tick`; the command went out long before it
+        assert t_early - t_put < PERIOD / 2, (t_early - t_put, t_early - tick)
+        # a burst right after: latest wins at the next tick, no extra setpoints in between
+        for vx in (0.05, 0.1, 0.15, 0.3):
+            client.cmd.put(json.dumps({"vx": vx, "vy": 0.0, "wz": 0.0}))
+            await asyncio.sleep(0.01)
+        await wait_for(lambda: bridge.counters.commands >= 5, 10, "the burst to arrive")
+        between = [f for f in watch.after(t_early) if f[0] < tick + PERIOD / 2]
+        assert between == [], between
+        # the tick after uses the newest command (0.3 m/s): a faster wheel than the first early step
+        await wait_for(lambda: watch.after(t_early), 3 * PERIOD + 10, "the next tick")
+        assert watch.after(t_early)[0][1] > speed
+    finally:
+        watch.close()
+        client.close()
+        bridge.stop()
+        await runner
+        await bridge.__aexit__(None, None, None)
+
+
+@pytest.mark.parametrize("why", ["config off", "jerk limit"])
+async def test_without_immediate_commands_the_command_waits_for_the_tick(why):
+    port = free_port()
+    cfg = slow_config(port, immediate_commands=why != "config off")
+    if why == "jerk limit":
+        x = AxisLimits(max_velocity=1.0, max_acceleration=5.0, max_jerk=50.0)
+        cfg = dataclasses.replace(cfg, limits=dataclasses.replace(
+            cfg.limits, linear=dataclasses.replace(cfg.limits.linear, x=x)))
+    bridge, runner = await running(cfg)
+    watch, client = Watch(bridge), Client(port, bridge.config.key_prefix)
+    try:
+        assert not bridge._immediate
+        await just_after_a_tick(watch)
+        t_put = time.monotonic()
+        client.cmd.put(json.dumps({"vx": 0.2, "vy": 0.0, "wz": 0.0}))
+        await wait_for(lambda: bridge.counters.commands >= 1, 10, "the command to arrive")
+        await wait_for(lambda: any(s > 0 for _, s in watch.after(t_put)), 3 * PERIOD + 10, "a moving setpoint")
+        t_moving = next(f for f in watch.after(t_put) if f[1] > 0)[0]
+        # the tick comes ~PERIOD after the last one: it cannot come early
+        assert t_moving - t_put > PERIOD / 4
+    finally:
+        watch.close()
+        client.close()
+        bridge.stop()
+        await runner
+        await bridge.__aexit__(None, None, None)
