@@ -149,8 +149,8 @@ Free for extensions: 0x001-0x0FF (safety), 0x180-0x1FF (commands), 0x300-0x6FF (
 Drive-side quantities are at the MOTOR shaft; the host applies the gear ratio. Angles in rad, CCW positive.
 Every frame ends with RollingCounter (high nibble of byte dlc-2, +1 mod 16 per frame) and Crc (last byte):
 CRC-8/SAE-J1850 (poly 0x1D, init 0xFF, xorout 0xFF) over the frame id as 2 bytes little endian followed by
-bytes 0..dlc-2. A drive stops (torque off) when SETPOINT_n or HOST_HB is missing for 50 ms (5 cycles),
-when HOST_HB.HostState is not OPERATIONAL, or when any frame arrives on id 0x000."""
+bytes 0..dlc-2. A drive stops (torque off) when SETPOINT_n is missing for 50 ms or HOST_HB for 500 ms (5 of
+their cycles each), when HOST_HB.HostState is not OPERATIONAL, or when any frame arrives on id 0x000."""
 
 _DRIVES = [f"DRIVE_{n}" for n in AMR_NODES]
 

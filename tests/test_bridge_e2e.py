@@ -11,12 +11,14 @@ import sys
 import threading
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 import zenoh
 from rosbags.typesys import Stores, get_typestore
 
 from amrbridge import Bridge
+from amrbridge.can.fastdecode import crc8_sae_j1850
 from amrbridge.service import State
 from amrbridge.transport.zenoh_config import loopback_config
 from tests.helpers import ROOT, free_port, test_config
@@ -200,3 +202,30 @@ async def test_liveliness_token_and_infeasible_commands(port):
             token_sub.undeclare()
         if client is not None:
             await asyncio.to_thread(client.close)
+
+
+async def test_estop_frames_carry_a_moving_rolling_counter_and_a_valid_crc(port):
+    cfg = test_config(port=port)
+    async with Bridge(cfg, simulate=True) as bridge:
+        db = bridge.protocol.database
+        estop_id = db.get_message_by_name("ESTOP").frame_id
+        watch = can.Bus(interface="virtual", channel=cfg.can.channel,
+                        can_filters=[{"can_id": estop_id, "can_mask": 0x7FF, "extended": False}])
+        runner = asyncio.create_task(bridge.run())
+        try:
+            await wait_for(lambda: bridge.state is State.RUNNING, 15, "running")
+            bridge._on_estop_sample(b"stop", "text/plain", False)
+            frames: list[can.Message] = []
+            while len(frames) < 20:  # the e-stop frame goes out every control period while active
+                m = await asyncio.to_thread(watch.recv, 5.0)
+                assert m is not None, "no ESTOP frame within 5 s"
+                frames.append(m)
+        finally:
+            watch.shutdown()
+            bridge.stop()
+            await runner
+    counters = [db.decode_message(estop_id, bytes(m.data))["RollingCounter"] for m in frames]
+    assert all((b - a) % 16 == 1 for a, b in zip(counters, counters[1:], strict=False)), counters
+    # and each frame's CRC-8/SAE-J1850 (over the id as 2 bytes LE + the data before it) is right for its counter
+    prefix = estop_id.to_bytes(2, "little")
+    assert all(crc8_sae_j1850(prefix + bytes(m.data[:-1])) == m.data[-1] for m in frames)

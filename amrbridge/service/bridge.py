@@ -90,6 +90,7 @@ class Bridge:
         self._last_notes: tuple[str, ...] = ()
         self._setpoint_counter = [0] * n
         self._hb_counter = 0
+        self._estop_counter = 0
         self._cmd: messages.Command | None = None
         self._cmd_time = -math.inf
         # a fresh command wakes the control loop early, unless a jerk limit needs equal steps
@@ -407,8 +408,9 @@ class Bridge:
         self._commanded[:] = 0.0
         self._commanded_list = [0.0] * self.model.n_wheels
         frames: list[can.Message] = []
-        if estop:
-            frames.extend(protocol.encode_estop())
+        if estop:  # a rolling counter that moves, as on every other frame: a frozen host looks different
+            frames.extend(protocol.encode_estop(counter=self._estop_counter))
+            self._estop_counter = (self._estop_counter + 1) & 0xF
         for i in range(self.model.n_wheels):
             frames.extend(protocol.encode_setpoint(i, 0.0, None, counter=self._next_counter(i)))
         self._send(frames)

@@ -13,9 +13,9 @@ and sends encoder (+ steering) feedback; drive heartbeats go out every ``sim.hea
 What each profile's firmware does (derived from the compiled protocol, so a custom DBC gets the nearest rule):
 
 - amr_drive: enabled by ControlMode in every SETPOINT_n, and only while HOST_HB says OPERATIONAL. Stops
-  when SETPOINT_n is missing for 5 of its cycles (50 ms) or HOST_HB for 5 of its cycles (0.5 s; the DBC
-  comment says 50 ms for both, which a 100 ms HOST_HB could never meet). E-stop: heartbeat state ESTOP until
-  an OPERATIONAL HOST_HB arrives after the ESTOP frames stopped ("cleared only by HOST_HB").
+  when SETPOINT_n is missing for 5 of its cycles (50 ms) or HOST_HB for 5 of its cycles (0.5 s), as the DBC
+  says. E-stop: heartbeat state ESTOP until an OPERATIONAL HOST_HB arrives after the ESTOP frames stopped
+  ("cleared only by HOST_HB").
 - odrive: boots IDLE; Set_Axis_State CLOSED_LOOP_CONTROL enables, IDLE disables; setpoint watchdog
   ``watchdog`` (0.1 s). Estop disarms the axis (IDLE, Axis_Error ESTOP_REQUESTED) until the next
   CLOSED_LOOP_CONTROL request.
