@@ -2,7 +2,9 @@
 
 The log is read with python-can's ``can.LogReader`` (format from the suffix, ``.gz`` allowed), every frame
 goes through the robot's protocol and the estimator (:func:`amrbridge.replay.replay`) and the final pose
-is printed as one JSON line::
+is printed as one JSON line. A plain candump ``.log`` (or ``.log.gz``) is first tried with the vectorised
+:func:`amrbridge.replay_fast.replay_fast` (same result, ~20× faster), which steps aside for anything it cannot
+reproduce exactly; ``--exact`` skips it, ``--verbose`` says which path ran and why::
 
     {"x": 1.66, "y": 1.55, "theta": 1.5, "frames": 1503, "steps": 500, "duration": 5.01,
      "used": 1503, "ignored": 0, "bad": {}}
@@ -32,6 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plot", metavar="OUT.png", default=None, help="write a PNG of the path (matplotlib)")
     p.add_argument("--progress", action="store_true", help="progress bar on stderr even if it is no TTY")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    p.add_argument("--exact", action="store_true",
+                   help="always the per-frame path (python-can reader, decode and estimator per frame)")
+    p.add_argument("--verbose", "-v", action="store_true", help="say on stderr which replay path ran, and why")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -48,16 +53,20 @@ def main(args: argparse.Namespace) -> int:
     bar = None
     if not args.quiet and (args.progress or sys.stderr.isatty()):
         bar = ProgressBar(sys.stderr, _position_probe(reader), _size(path))
-    try:
-        with reader:
-            result = replay(reader, protocol, cfg.drive.model, cfg.drive.odometry.integration,
-                            progress=bar)
-    except Exception as exc:  # python-can's readers raise whatever their parser hits on a malformed file
-        if bar is not None:
-            bar.clear()
-        if isinstance(exc, AmrBridgeError):
-            raise
-        raise UsageError(f"{path}: cannot read the log ({_describe(exc)})") from None
+    result = _fast(path, protocol, cfg, args)
+    if result is not None:
+        reader.stop()  # opened only to check the file as the exact path does
+    else:
+        try:
+            with reader:
+                result = replay(reader, protocol, cfg.drive.model, cfg.drive.odometry.integration,
+                                progress=bar)
+        except Exception as exc:  # python-can's readers raise whatever their parser hits on a malformed file
+            if bar is not None:
+                bar.clear()
+            if isinstance(exc, AmrBridgeError):
+                raise
+            raise UsageError(f"{path}: cannot read the log ({_describe(exc)})") from None
     if bar is not None:
         bar.finish(result.frames)
     if result.frames == 0:
@@ -74,6 +83,26 @@ def main(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- input
+def _fast(path: Path, protocol, cfg, args: argparse.Namespace):
+    """The vectorised replay of a candump .log, or None (then the per-frame path runs)."""
+    def explain(reason: str) -> None:
+        if args.verbose:
+            print(f"replay: per-frame path ({reason})", file=sys.stderr)
+
+    suffixes = [s.lower() for s in path.suffixes]
+    if args.exact:
+        return explain("--exact")
+    if suffixes[-1:] != [".log"] and suffixes != [".log", ".gz"]:
+        return explain("the fast path reads candump .log files only")
+    from amrbridge.replay_fast import replay_fast
+
+    result = replay_fast(path, protocol, cfg.drive.model, cfg.drive.odometry.integration,
+                         explain=lambda reason: explain(f"the fast path does not apply: {reason}"))
+    if result is not None and args.verbose:
+        print("replay: fast path (vectorised candump reader and batch decode)", file=sys.stderr)
+    return result
+
+
 def _open_log(path: Path, usage_error: type[Exception]):
     import can
 
