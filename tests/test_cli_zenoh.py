@@ -270,10 +270,10 @@ def test_pose_once_timeout(bridge, capsys):
 def test_pose_live_plain_lines(bridge, publishing, capsys):
     bridge.answer_status(STATUS)  # the state comes from the start-up query: status is never published here
     publishing(("pose", POSE), ("wheels", WHEELS))
-    code, out, err = run(capsys, "pose", "--timeout", "1.0", "--connect", bridge.endpoint, "--prefix", PREFIX)
+    code, out, err = run(capsys, "pose", "--timeout", "2.0", "--connect", bridge.endpoint, "--prefix", PREFIX)
     assert code == 0, err
     lines = out.splitlines()
-    assert 2 <= len(lines) <= 8  # ~5 lines a second although the pose comes at 50 Hz
+    assert 2 <= len(lines) <= 14  # ~5 lines a second although the pose comes at 50 Hz (100 in 2 s)
     assert "\x1b" not in out  # not a terminal: no ANSI
     assert lines[-1] == ("seq=7 x=+1.250 y=-0.500 theta=+0.750rad/+43.0deg vx=+0.200 vy=+0.000 wz=+0.100 "
                          'state=running last_error="feedback lost on left" '

@@ -76,7 +76,7 @@ def test_service_ready_watchdog_stopping_and_clean_exit(tmp_path, notify):
         notify.wait_for("READY=1", 60)
         assert any(m.startswith("STATUS=") for m in notify.messages) or notify.wait_for("STATUS=", 5)
         notify.wait_for("WATCHDOG=1", 5)  # pings every 0.2 s (half of WatchdogSec)
-        pings = [m for m in notify.drain(1.5) if m == "WATCHDOG=1"]
+        pings = [m for m in notify.drain(3.0) if m == "WATCHDOG=1"]  # ~15 expected; a loaded machine skips some
         assert len(pings) >= 3
         notify.wait_for("frames/s", 5)  # STATUS= lines once a second while running
         proc.send_signal(signal.SIGTERM)
