@@ -55,7 +55,7 @@ __all__ = ["NotApplicable", "replay_fast"]
 
 log = logging.getLogger(__name__)
 
-#: Distinct line layouts (channel, id width, DLC, direction, timestamp width) handled before giving up.
+#: Layouts (channel, id width, DLC, direction, timestamp digits) of lines of one length, before giving up.
 MAX_LAYOUTS = 64
 _LINE = re.compile(rb"\((\d+)\.(\d+)\) ([!-~]+) ([0-9A-Fa-f]+)#([0-9A-Fa-f]*)( [RrTt])?")
 _TABLE = np.array(_J1850, dtype=np.uint8)
@@ -156,12 +156,10 @@ def parse(data: bytes) -> Frames:
     key = np.empty(n, dtype=np.int64)
     dlc = np.empty(n, dtype=np.int64)
     payload = np.zeros((n, 8), dtype=np.uint8)
-    layouts = 0
     for rows, where in groups:
-        for sel, (s, k, d) in _by_layout(rows):
-            layouts += 1
-            if layouts > MAX_LAYOUTS:
-                raise NotApplicable(f"more than {MAX_LAYOUTS} line layouts")
+        for layouts, (sel, (s, k, d)) in enumerate(_by_layout(rows), 1):
+            if layouts > MAX_LAYOUTS:  # each layout is one more pass over the lines left
+                raise NotApplicable(f"more than {MAX_LAYOUTS} layouts of {rows.width}-byte lines")
             at = where if sel is None else sel if where is None else where[sel]
             if at is None:
                 at = slice(None)
@@ -235,6 +233,8 @@ class _Layout:
         ok = np.ones(rows.n, dtype=bool)
         for offset, text in self.literals:
             ok &= rows.field(offset, len(text)) == text
+        if self.data[1] - self.data[0] >= 2 and self.data[1] == self.width:
+            ok &= rows.field(self.width - 2, 1) != b" "  # a line of this width with a " R" suffix is not ours
         return ok
 
     def extract(self, rows: _Rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
