@@ -43,7 +43,7 @@ from typing import NamedTuple
 import numpy as np
 from cantools.database.conversion import IdentityConversion
 
-from amrbridge.can.fastdecode import _J1850, _Bits, _Field, _layout, _needs_check, _scaling
+from amrbridge.can.fastdecode import _J1850, RangeViolation, _Bits, _Field, _layout, _needs_check, _scaling
 from amrbridge.can.protocol import _CHECKED, EXT_FLAG, TAU, FeedbackKind, Protocol
 from amrbridge.estimator import MIN_STEP
 from amrbridge.kinematics.model import DriveModel
@@ -160,12 +160,17 @@ def parse(data: bytes) -> Frames:
         for layouts, (sel, (s, k, d)) in enumerate(_by_layout(rows), 1):
             if layouts > MAX_LAYOUTS:  # each layout is one more pass over the lines left
                 raise NotApplicable(f"more than {MAX_LAYOUTS} layouts of {rows.width}-byte lines")
-            at = where if sel is None else sel if where is None else where[sel]
-            if at is None:
-                at = slice(None)
+            at = _frame_index(where, sel)
             stamp[at], key[at], dlc[at] = s, k, d.shape[1]
             payload[at, :d.shape[1]] = d
     return Frames(stamp, key, dlc, payload)
+
+
+def _frame_index(where: np.ndarray | None, sel: np.ndarray | None):
+    """Frame numbers of the lines ``sel`` (None: all) of a group whose lines are frames ``where`` (None: all)."""
+    if sel is None:
+        return slice(None) if where is None else where
+    return sel if where is None else where[sel]
 
 
 def _line_groups(data: bytes, a: np.ndarray) -> tuple[list[tuple[_Rows, np.ndarray]], int]:
@@ -442,7 +447,10 @@ def _values(rows: np.ndarray, signal, src: _Source) -> np.ndarray:
     value = raw if isinstance(conv, IdentityConversion) else raw * conv.scale + conv.offset
     names = src.frame.decoder.names
     for i in (0, -1):
-        want = src.frame.decoder.unpack(bytes(rows[i, :src.length]))[names.index(signal.name)]
+        try:
+            want = src.frame.decoder.unpack(bytes(rows[i, :src.length]))[names.index(signal.name)]
+        except RangeViolation as exc:  # another checked signal of this frame, not yet looked at
+            raise NotApplicable(f"{src.name}: {exc.name} out of its DBC range (range)") from None
         if not (value[i] == want or (math.isnan(want) and math.isnan(value[i]))):
             raise NotApplicable(f"{src.name}: batch decode of {signal.name} disagrees with the decoder")
     return value

@@ -13,7 +13,11 @@ Figures (frames/s, median of runs):
   frame, tick unwrapping, numpy ``lstsq`` forward kinematics per complete set, Euler integration;
 - ``vectorised.file``: a prototype fast path (numpy over the whole file: candump text → ids / payloads, CRC and
   counter checks, tick unwrapping, FK as one matrix product, ``integrate_many``) for regular logs of a
-  fixed-geometry drive — a proposal, checked against ``replay()``'s final pose.
+  fixed-geometry drive — the proposal ``fast.file`` supersedes (kept while the smoke test expects its figure);
+- ``fast.file``: ``amrbridge.replay_fast.replay_fast(path, …)``, what ``amrbridge replay`` runs on a plain candump
+  ``.log`` (numpy over the whole file: candump text → stamps / ids / payloads, DLC, CRC, range and counter checks
+  per id in one batch, set completion, forward kinematics, integration), checked against ``replay()``:
+  ``check.fast_vs_replay`` is the final position difference (steps, stamps and twists must be equal).
 
 A cProfile of ``replay.file`` on the first frames names where the time goes (µs per frame, own time).
 """
@@ -203,9 +207,11 @@ def main(argv: list[str] | None = None) -> int:
     args.frames = args.frames or 1_000_000
     args.runs = args.runs or 3
     import can
+    import numpy as np
 
     from amrbridge.can.protocol import compile_protocol
     from amrbridge.replay import replay
+    from amrbridge.replay_fast import replay_fast
 
     rep = Reporter("replay", args.out)
     path = log_path(args.frames)
@@ -221,7 +227,8 @@ def main(argv: list[str] | None = None) -> int:
     figs: dict[str, list[float]] = {}
     messages = None
     result = None
-    cantools_pose = vec_pose = None
+    cantools_pose = vec_pose = fast = None
+    why: list[str] = []
     for _ in range(args.runs):
         t = time.perf_counter()
         messages = list(can.LogReader(path))
@@ -241,15 +248,20 @@ def main(argv: list[str] | None = None) -> int:
             figs.setdefault("vectorised.file", []).append(N / (time.perf_counter() - t))
         except ValueError as exc:
             vec_pose = str(exc)
+        t = time.perf_counter()
+        fast = replay_fast(path, protocol, model, integ, explain=why.append)
+        if fast is not None:
+            figs.setdefault("fast.file", []).append(N / (time.perf_counter() - t))
     assert result is not None and messages is not None
     pose = result.pose
     notes = {"parse": "can.LogReader alone", "replay.file": "amrbridge replay's path",
              "replay.memory": "decode + estimator, frames in memory",
              "cantools.memory": "db.decode_message + lstsq per set",
-             "vectorised.file": "prototype: numpy over the whole file"}
+             "vectorised.file": "prototype: numpy over the whole file",
+             "fast.file": "replay_fast: numpy over the whole file (amrbridge replay on a .log)"}
     for key, vals in figs.items():
         rep.figure(f"{key}.frames_per_s", vals, "frames/s", **extra, note=notes[key])
-    for key in ("replay.file", "replay.memory", "cantools.memory", "vectorised.file", "parse"):
+    for key in ("replay.file", "replay.memory", "cantools.memory", "vectorised.file", "fast.file", "parse"):
         if key in figs:
             rep.figure(f"{key}.us_per_frame", [1e6 / v for v in figs[key]], "us", **extra)
     ratio = [r / c for r, c in zip(figs["replay.memory"], figs["cantools.memory"], strict=True)]
@@ -257,6 +269,9 @@ def main(argv: list[str] | None = None) -> int:
     if "vectorised.file" in figs:
         ratio = [v / r for v, r in zip(figs["vectorised.file"], figs["replay.file"], strict=True)]
         rep.figure("ratio.vectorised_over_replay", ratio, "x", **extra, note="from the file, same run")
+    if "fast.file" in figs:
+        ratio = [v / r for v, r in zip(figs["fast.file"], figs["replay.file"], strict=True)]
+        rep.figure("ratio.fast_over_replay", ratio, "x", **extra, note="from the file, same run")
     rep.figure("replay.steps", result.steps, "steps", **extra, bad=result.bad, used=result.used,
                final_pose=[pose.x, pose.y, pose.theta])
     if cantools_pose is not None:
@@ -268,6 +283,16 @@ def main(argv: list[str] | None = None) -> int:
                    dtheta=abs(vec_pose[2] - pose.theta), note="final position difference")
     elif vec_pose is not None:
         rep.figure("check.vectorised_vs_replay", None, "m", **extra, note=f"not applicable: {vec_pose}")
+    if fast is not None:
+        same = (fast.steps == result.steps and fast.used == result.used and fast.bad == result.bad
+                and all(np.array_equal(getattr(fast, c), getattr(result, c)) for c in ("t", "vx", "vy", "wz")))
+        traj = max(np.max(np.abs(fast.x - result.x), initial=0.0), np.max(np.abs(fast.y - result.y), initial=0.0))
+        rep.figure("check.fast_vs_replay", math.hypot(fast.pose.x - pose.x, fast.pose.y - pose.y), "m", **extra,
+                   steps=fast.steps, same_counts_stamps_twists=same, max_trajectory_diff=float(traj),
+                   dtheta=abs(math.remainder(fast.pose.theta - pose.theta, 2 * math.pi)),
+                   note="final position difference")
+    else:
+        rep.figure("check.fast_vs_replay", None, "m", **extra, note=f"not applicable: {why[-1] if why else '?'}")
     if gen_s is not None:
         rep.figure("log_generation_s", gen_s, "s", **extra, note="once, cached (firmware encoder)")
     # where the time goes

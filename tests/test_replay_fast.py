@@ -264,8 +264,9 @@ def _corrupt(kind: str, cfg, p, msgs: list[can.Message]) -> list[can.Message]:
         msgs.remove(next(x for x in msgs if x.arbitration_id == 0x701 and x.timestamp > START + 1))
     elif kind == "bad_dlc":
         msgs[j] = can.Message(timestamp=m.timestamp, arbitration_id=0x201, is_extended_id=False, data=m.data[:6])
-    elif kind == "range":  # DriveState 7 (VAL_ 0…4), with a valid CRC
-        hb = next(i for i, x in enumerate(msgs) if x.arbitration_id == 0x701 and x.timestamp > START + 1)
+    elif kind in ("range", "range_first"):  # DriveState 7 (VAL_ 0…4), with a valid CRC; mid-log or the first
+        hb = next(i for i, x in enumerate(msgs) if x.arbitration_id == 0x701
+                  and (kind == "range_first" or x.timestamp > START + 1))
         msgs[hb] = _reframe(p, msgs[hb], b"\x07" + bytes(msgs[hb].data[1:]))
     elif kind == "irregular":  # the left wheel reports twice in one cycle (counters and CRCs fixed up)
         msgs.insert(j + 1, copy.copy(m))
@@ -295,6 +296,7 @@ def _renumber(p, msgs: list[can.Message], can_id: int) -> list[can.Message]:
     ("counter", "counter", {}),  # replay() does not check rolling counters: same result, but not ours
     ("bad_dlc", "bad_dlc", {"bad_dlc": 1}),
     ("range", "range", {"range": 1}),
+    ("range_first", "range", {"range": 1}),
     ("irregular", "twice within a set", {}),
     ("same_stamp", "MIN_STEP", {}),
 ])
