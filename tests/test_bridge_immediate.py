@@ -136,3 +136,34 @@ async def test_without_immediate_commands_the_command_waits_for_the_tick(why):
         bridge.stop()
         await runner
         await bridge.__aexit__(None, None, None)
+
+
+async def test_an_early_step_and_the_tick_after_share_the_acceleration_budget():
+    port = free_port()
+    cfg = slow_config(port)
+    a = 0.5  # m/s²: a ramp to 0.4 m/s takes 0.8 s, less than the 2 s between ticks
+    cfg = dataclasses.replace(cfg, limits=dataclasses.replace(cfg.limits, linear=dataclasses.replace(
+        cfg.limits.linear, x=AxisLimits(max_acceleration=a))))
+    r = cfg.drive.model.wheels[0].radius
+    bridge, runner = await running(cfg)
+    watch, client = Watch(bridge), Client(port, bridge.config.key_prefix)
+    try:
+        assert bridge._immediate
+        tick = await just_after_a_tick(watch)
+        t_put = time.monotonic()
+        client.cmd.put(json.dumps({"vx": 0.4, "vy": 0.0, "wz": 0.0}))
+        await wait_for(lambda: any(s > 0 for _, s in watch.after(t_put)), 10, "a moving setpoint")
+        t_early, speed_early = next(f for f in watch.after(t_put) if f[1] > 0)
+        # the early step may only use the time since the tick (given a whole period it would jump to 0.4 m/s);
+        # 0.1 s of slack for the two frames' different trips to the watching thread
+        assert speed_early * r <= a * (t_early - tick + 0.1), (speed_early * r, t_early - tick)
+        await wait_for(lambda: watch.after(t_early), 3 * PERIOD + 10, "the next tick")
+        speed_next = watch.after(t_early)[0][1]
+        assert speed_early < speed_next
+        assert speed_next * r == pytest.approx(0.4, abs=1e-3)  # ~2 s after the early step: ramp done
+    finally:
+        watch.close()
+        client.close()
+        bridge.stop()
+        await runner
+        await bridge.__aexit__(None, None, None)
