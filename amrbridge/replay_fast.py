@@ -1,14 +1,15 @@
 """Vectorised ``amrbridge replay`` for plain candump ``.log`` files: the whole file at once with numpy.
 
-Why: :func:`amrbridge.replay.replay` pays python-can's reader (~5 µs/frame) plus a decode and an estimator
-call per frame; on this project's 2-core VM that is ~100 k frames/s on a 1 M-frame log. Here the text is
-parsed with byte-string views over the file, every consumed message is decoded in one batch per CAN id,
-and the odometry is a few array operations (see ``benchmarks/bench_replay.py``: ``fast.file``).
+Why: :func:`amrbridge.replay.replay` pays python-can's reader (~5.7 µs/frame) plus a decode and an estimator
+call per frame: 108 k frames/s on the 1 M-frame log of ``benchmarks/bench_replay.py`` (2-core VM, median of
+3). Here the text is parsed with byte-string views over the whole file, every consumed message is checked
+and decoded in one batch per CAN id, and the odometry is a few array operations: 2.5 M frames/s (``fast.file``,
+same run, 23× ``replay.file``).
 
-:func:`replay_fast` returns exactly what ``replay(can.LogReader(path), …)`` returns — same counts, same
-steps and stamps, the same twists bit for bit, the pose within ~1e-12 (the positions are summed with
-``integrate_many``'s cumulative sums instead of step by step) — or None when it cannot promise that. It
-assumes, and checks, each of:
+:func:`replay_fast` returns what ``replay(can.LogReader(path), …)`` returns — the same counts, steps,
+stamps and twists bit for bit, the poses to 1.5e-11 m over those 227 k steps (the integration is summed
+cumulatively, in long double, not step by step) — or None when it cannot promise that. It assumes, and
+checks, each of:
 
 - the file: candump lines ``(SECONDS.FRACTION) CHANNEL ID#HEXDATA`` with an optional `` R``/`` T``
   direction (python-can writes one), 3- or 8-digit ids, at most 8 data bytes, ``\\n`` line ends, at most
@@ -17,8 +18,9 @@ assumes, and checks, each of:
 - the protocol: every consumed message has a layout :mod:`amrbridge.can.fastdecode` compiles, the signals
   read or range-checked are byte-aligned fields or bit fields in one byte; each wheel has exactly one
   message with a position (tick counter or angle), no steering;
-- the frames: every consumed frame has its DLC, CRC, checked ranges and a rolling counter that advances by
-  one (what the exact path would count as bad → None, so that it counts them);
+- the frames: every consumed frame has its DLC, CRC, checked ranges (what the exact path would count as
+  bad → None, so that it counts them) and a rolling counter that advances by one (stricter than needed:
+  replay() does not check counters; a gap means a lost frame, so this path leaves such logs to it);
 - the drive: fixed geometry (no steerable wheels), every wheel measured (no castors);
 - the order: after each wheel's first (baseline) frame, the position frames come in sets holding every
   wheel exactly once (any order within a set), and consecutive sets are ≥ ``MIN_STEP`` apart. Then the
