@@ -90,10 +90,9 @@ def _fast(path: Path, protocol, cfg, args: argparse.Namespace):
             print(f"replay: per-frame path ({reason})", file=sys.stderr)
 
     suffixes = [s.lower() for s in path.suffixes]
-    if args.exact:
-        return explain("--exact")
-    if suffixes[-1:] != [".log"] and suffixes != [".log", ".gz"]:
-        return explain("the fast path reads candump .log files only")
+    if args.exact or (suffixes[-1:] != [".log"] and suffixes != [".log", ".gz"]):
+        explain("--exact" if args.exact else "the fast path reads candump .log files only")
+        return None
     from amrbridge.replay_fast import replay_fast
 
     result = replay_fast(path, protocol, cfg.drive.model, cfg.drive.odometry.integration,
