@@ -59,6 +59,8 @@ log = logging.getLogger(__name__)
 
 #: Layouts (channel, id width, DLC, direction, timestamp digits) of lines of one length, before giving up.
 MAX_LAYOUTS = 64
+#: Largest (uncompressed) log read whole: ~25 M frames; the parse holds about three times that in memory.
+MAX_BYTES = 1 << 30
 _LINE = re.compile(rb"\((\d+)\.(\d+)\) ([!-~]+) ([0-9A-Fa-f]+)#([0-9A-Fa-f]*)( [RrTt])?")
 _TABLE = np.array(_J1850, dtype=np.uint8)
 
@@ -98,14 +100,22 @@ def _replay(path: Path, protocol: Protocol, model: DriveModel, integration: Inte
 
 
 # ---------------------------------------------------------------------------------------------- the file
-def _read(path: Path) -> bytes:
+def _read(path: Path, limit: int | None = None) -> bytes:
+    """The whole file (the parse needs ~3× its size in memory: past ``limit`` bytes the streaming path is
+    the better deal)."""
+    limit = MAX_BYTES if limit is None else limit
     suffixes = [s.lower() for s in path.suffixes]
     try:
         if suffixes[-1:] == [".log"]:
+            if path.stat().st_size > limit:
+                raise NotApplicable(f"larger than {limit} bytes: read frame by frame")
             return path.read_bytes()
         if len(suffixes) == 2 and suffixes == [".log", ".gz"]:  # as python-can's LogReader decides
             with gzip.open(path, "rb") as f:
-                return f.read()
+                data = f.read(limit + 1)
+            if len(data) > limit:
+                raise NotApplicable(f"larger than {limit} bytes uncompressed: read frame by frame")
+            return data
     except (OSError, EOFError) as exc:  # the exact path reports it
         raise NotApplicable(f"cannot read the file ({exc})") from None
     raise NotApplicable(f"not a candump .log file ({''.join(path.suffixes) or 'no suffix'})")

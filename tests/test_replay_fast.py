@@ -15,6 +15,7 @@ import can
 import numpy as np
 import pytest
 
+import amrbridge.replay_fast as replay_fast_module
 from amrbridge.can.fastdecode import crc8_sae_j1850
 from amrbridge.can.protocol import compile_protocol
 from amrbridge.cli import main
@@ -168,6 +169,18 @@ def test_candump_form_and_gzip(tmp_path, name):
     for path in (write_log(tmp_path / "drive.log", msgs, writer="candump"),
                  write_log(tmp_path / "drive.log.gz", msgs, writer="candump")):
         assert_same(fast(path, cfg, p), exact(path, cfg, p))
+
+
+def test_a_log_too_big_to_hold_goes_frame_by_frame(tmp_path, logs, monkeypatch):
+    cfg, p, msgs, path = logs["differential"]
+    gz = write_log(tmp_path / "drive.log.gz", msgs, writer="candump")
+    assert fast(path, cfg, p) is not None and fast(gz, cfg, p) is not None
+    assert path.stat().st_size > 10_000 and len(gzip.decompress(gz.read_bytes())) > 10_000
+    monkeypatch.setattr(replay_fast_module, "MAX_BYTES", 10_000)
+    for log in (path, gz):
+        reasons: list[str] = []
+        assert fast(log, cfg, p, reasons) is None
+        assert len(reasons) == 1 and "larger than" in reasons[0], reasons
 
 
 @pytest.mark.parametrize("name", ["skid_steer", "mecanum", "omni"])
