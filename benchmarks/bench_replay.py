@@ -11,9 +11,6 @@ Figures (frames/s, median of runs):
 - ``replay.memory``: ``replay(messages, …)`` on the frames already in memory (decode + estimator only);
 - ``cantools.memory``: the loop a user would write on the same in-memory frames: ``db.decode_message`` per
   frame, tick unwrapping, numpy ``lstsq`` forward kinematics per complete set, Euler integration;
-- ``vectorised.file``: a prototype fast path (numpy over the whole file: candump text → ids / payloads, CRC and
-  counter checks, tick unwrapping, FK as one matrix product, ``integrate_many``) for regular logs of a
-  fixed-geometry drive — the proposal ``fast.file`` supersedes (kept while the smoke test expects its figure);
 - ``fast.file``: ``amrbridge.replay_fast.replay_fast(path, …)``, what ``amrbridge replay`` runs on a plain candump
   ``.log`` (numpy over the whole file: candump text → stamps / ids / payloads, DLC, CRC, range and counter checks
   per id in one batch, set completion, forward kinematics, integration), checked against ``replay()``:
@@ -126,71 +123,6 @@ def cantools_loop(messages, cfg, protocol) -> tuple[float, float, float, int]:
     return x, y, th, steps
 
 
-_J1850 = None
-
-
-def vectorised_replay(path: Path, cfg, protocol):
-    """Prototype: the whole candump file with numpy. Assumes what it checks: 8-byte standard frames, the
-    amr_drive ENC_FB layout (int32 ticks, rolling counter in byte 6, CRC-8 in byte 7) and a regular log (every
-    wheel once per cycle, in one order). Returns (x, y, theta, steps) or raises ValueError."""
-    import numpy as np
-
-    from amrbridge.can.fastdecode import _table
-    from amrbridge.odometry import Pose2D, integrate_many
-
-    table = np.array(_table(0x1D), dtype=np.uint8)
-    data = path.read_bytes().translate(bytes.maketrans(b"()#", b"   "))
-    tok = data.split()
-    if len(tok) % 4:
-        raise ValueError("not a plain candump log")
-    ids_tok = tok[2::4]
-    pay_tok = tok[3::4]
-    if any(len(t) != 3 for t in ids_tok[:1000]) or any(len(t) != 16 for t in pay_tok[:1000]):
-        raise ValueError("not 8-byte standard frames")
-    stamps = np.array(tok[0::4]).astype(np.float64)
-    ids = np.frombuffer(bytes.fromhex((b"0" + b"0".join(ids_tok)).decode()), dtype=">u2").astype(np.int64)
-    payload = np.frombuffer(bytes.fromhex(b"".join(pay_tok).decode()), dtype=np.uint8).reshape(-1, 8)
-    if len(ids) != len(stamps) or len(payload) != len(stamps):
-        raise ValueError("irregular frames")
-    wheels = protocol.wheels
-    enc_ids = []
-    for w in wheels:
-        m = protocol.database.get_message_by_name(w.messages["feedback"])
-        enc_ids.append(m.frame_id)
-    sel = np.isin(ids, enc_ids)
-    eid, ep, et = ids[sel], payload[sel], stamps[sel]
-    # CRC-8/SAE-J1850 over the 2-byte id (LE) + 7 data bytes, every frame at once
-    crc = np.full(len(eid), 0xFF, dtype=np.uint8)
-    for col in (eid & 0xFF, eid >> 8):
-        crc = table[crc ^ col.astype(np.uint8)]
-    for j in range(7):
-        crc = table[crc ^ ep[:, j]]
-    if np.any((crc ^ 0xFF) != ep[:, 7]):
-        raise ValueError("CRC errors: fall back to replay()")
-    n = len(wheels)
-    m = len(eid) // n
-    order = np.array(enc_ids)
-    grid = eid[:m * n].reshape(m, n)
-    if not np.all(grid == order):
-        raise ValueError("irregular log: fall back to replay()")
-    ticks = ep[:m * n, :4].copy().view("<i4").reshape(m, n).astype(np.int64)
-    counters = (ep[:m * n, 6] >> 4).reshape(m, n).astype(np.int64)
-    if np.any((np.diff(counters, axis=0) % 16) != 1):
-        raise ValueError("rolling counter gaps")
-    d = np.diff(ticks, axis=0)
-    d = (d + (1 << 31)) % (1 << 32) - (1 << 31)
-    scale = np.array([w.counter.direction * 2 * math.pi / w.counter.ticks_per_wheel_rev for w in wheels])
-    delta = d * scale
-    set_stamp = et[:m * n].reshape(m, n).max(axis=1)
-    dts = np.diff(set_stamp)
-    model = cfg.drive.model
-    M = np.column_stack([model.forward(e).twist for e in np.eye(n)])
-    twists = (delta / dts[:, None]) @ M.T
-    traj = integrate_many(Pose2D(), twists, dts, cfg.drive.odometry.integration)
-    x, y, th = traj[-1]
-    return float(x), float(y), float(th), len(dts)
-
-
 # --------------------------------------------------------------------------------------------------- main
 
 
@@ -227,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     figs: dict[str, list[float]] = {}
     messages = None
     result = None
-    cantools_pose = vec_pose = fast = None
+    cantools_pose = fast = None
     why: list[str] = []
     for _ in range(args.runs):
         t = time.perf_counter()
@@ -243,12 +175,6 @@ def main(argv: list[str] | None = None) -> int:
         cantools_pose = cantools_loop(messages, cfg, protocol)
         figs.setdefault("cantools.memory", []).append(N / (time.perf_counter() - t))
         t = time.perf_counter()
-        try:
-            vec_pose = vectorised_replay(path, cfg, protocol)
-            figs.setdefault("vectorised.file", []).append(N / (time.perf_counter() - t))
-        except ValueError as exc:
-            vec_pose = str(exc)
-        t = time.perf_counter()
         fast = replay_fast(path, protocol, model, integ, explain=why.append)
         if fast is not None:
             figs.setdefault("fast.file", []).append(N / (time.perf_counter() - t))
@@ -257,18 +183,14 @@ def main(argv: list[str] | None = None) -> int:
     notes = {"parse": "can.LogReader alone", "replay.file": "amrbridge replay's path",
              "replay.memory": "decode + estimator, frames in memory",
              "cantools.memory": "db.decode_message + lstsq per set",
-             "vectorised.file": "prototype: numpy over the whole file",
              "fast.file": "replay_fast: numpy over the whole file (amrbridge replay on a .log)"}
     for key, vals in figs.items():
         rep.figure(f"{key}.frames_per_s", vals, "frames/s", **extra, note=notes[key])
-    for key in ("replay.file", "replay.memory", "cantools.memory", "vectorised.file", "fast.file", "parse"):
+    for key in ("replay.file", "replay.memory", "cantools.memory", "fast.file", "parse"):
         if key in figs:
             rep.figure(f"{key}.us_per_frame", [1e6 / v for v in figs[key]], "us", **extra)
     ratio = [r / c for r, c in zip(figs["replay.memory"], figs["cantools.memory"], strict=True)]
     rep.figure("ratio.replay_over_cantools", ratio, "x", **extra, note="in memory, same run")
-    if "vectorised.file" in figs:
-        ratio = [v / r for v, r in zip(figs["vectorised.file"], figs["replay.file"], strict=True)]
-        rep.figure("ratio.vectorised_over_replay", ratio, "x", **extra, note="from the file, same run")
     if "fast.file" in figs:
         ratio = [v / r for v, r in zip(figs["fast.file"], figs["replay.file"], strict=True)]
         rep.figure("ratio.fast_over_replay", ratio, "x", **extra, note="from the file, same run")
@@ -277,12 +199,6 @@ def main(argv: list[str] | None = None) -> int:
     if cantools_pose is not None:
         dx = math.hypot(cantools_pose[0] - pose.x, cantools_pose[1] - pose.y)
         rep.figure("check.cantools_vs_replay", dx, "m", **extra, note="final position difference (Euler vs exact)")
-    if isinstance(vec_pose, tuple):
-        dx = math.hypot(vec_pose[0] - pose.x, vec_pose[1] - pose.y)
-        rep.figure("check.vectorised_vs_replay", dx, "m", **extra, steps=vec_pose[3],
-                   dtheta=abs(vec_pose[2] - pose.theta), note="final position difference")
-    elif vec_pose is not None:
-        rep.figure("check.vectorised_vs_replay", None, "m", **extra, note=f"not applicable: {vec_pose}")
     if fast is not None:
         same = (fast.steps == result.steps and fast.used == result.used and fast.bad == result.bad
                 and all(np.array_equal(getattr(fast, c), getattr(result, c)) for c in ("t", "vx", "vy", "wz")))

@@ -23,7 +23,7 @@ EXPECTED = {
                "breakdown.skid_steer.step.forward", "profile.skid_steer."],
     "latency": ["pose.every_2ms.p99", "cmd.control_1000hz.p99"],
     "bench_replay": ["replay.file.frames_per_s", "cantools.memory.frames_per_s", "ratio.replay_over_cantools",
-                     "check.vectorised_vs_replay", "profile."],
+                     "check.fast_vs_replay", "profile."],
     "kinematics": ["differential.forward.vectorised", "mecanum.inverse.speedup", "steered.forward.scalar"],
     "soak": ["dropped_frames", "rss_slope", "frames_consumed_per_s"],
     "fleet": ["n1.poses_per_s_per_robot.min", "n1.lost", "max_n_sustained"],
