@@ -86,7 +86,9 @@ def replay(frames: Iterable[can.Message], protocol: Protocol, model: DriveModel,
            progress: Callable[[int], None] | None = None) -> ReplayResult:
     """Run recorded frames through decode → :class:`Estimator` → integration, in log order.
 
-    Encoder frames feed :meth:`Estimator.on_encoder` (tick counters unwrapped across wrap-around), steering
+    Frames are checked as the bridge checks them (DLC, CRC, ranges, rolling counters: a frame whose counter
+    did not advance by one counts as ``bad["counter"]`` and is not used; a position counter loses no travel by
+    it). Encoder frames feed :meth:`Estimator.on_encoder` (tick counters unwrapped across wrap-around), steering
     frames :meth:`Estimator.on_steering`; heartbeats are decoded (so a corrupted one counts as bad) but do
     not move the pose. A wheel whose mapping has a position signal is tracked by position only: its
     velocity-only frames (VESC ``STATUS`` next to ``STATUS_5``) are decoded and counted as used but not fed
@@ -103,6 +105,7 @@ def replay(frames: Iterable[can.Message], protocol: Protocol, model: DriveModel,
     est = Estimator(model, integration)
     on_encoder, on_steering = est.on_encoder, est.on_steering
     decode = protocol.decode
+    check = protocol.new_counter_checker().check  # as the bridge: a rolling-counter gap or repeat is bad
     rx_keys = frozenset(c.key for c in protocol.rx_ids)
     position_tracked = tuple("position" in w.messages for w in protocol.wheels)
     encoder, steering = FeedbackKind.ENCODER, FeedbackKind.STEERING
@@ -126,7 +129,7 @@ def replay(frames: Iterable[can.Message], protocol: Protocol, model: DriveModel,
             ignored += 1
             continue
         try:
-            fb = decode(aid, is_ext, msg.data, msg.timestamp)
+            fb = check(decode(aid, is_ext, msg.data, msg.timestamp))
         except FrameError as e:
             bad[e.reason] = bad.get(e.reason, 0) + 1
             continue

@@ -19,8 +19,8 @@ checks, each of:
   read or range-checked are byte-aligned fields or bit fields in one byte; each wheel has exactly one
   message with a position (tick counter or angle), no steering;
 - the frames: every consumed frame has its DLC, CRC, checked ranges (what the exact path would count as
-  bad → None, so that it counts them) and a rolling counter that advances by one (stricter than needed:
-  replay() does not check counters; a gap means a lost frame, so this path leaves such logs to it);
+  bad → None, so that it counts them) and a rolling counter that advances by one (replay() counts a gap
+  or a repeat as bad and drops that frame, as the bridge does);
 - the drive: fixed geometry (no steerable wheels), every wheel measured (no castors);
 - the order: after each wheel's first (baseline) frame, the position frames come in sets holding every
   wheel exactly once (any order within a set), and consecutive sets are ≥ ``MIN_STEP`` apart. Then the

@@ -315,3 +315,24 @@ def test_cli_warns_when_no_frame_is_for_this_protocol(capsys, log_file):
     code, out, err = run(capsys, "replay", "-c", CFG / "vesc_differential.yaml", log_file, "-q")
     assert code == 0 and json.loads(out)["used"] == 0
     assert err.startswith("warning: none of the") and "vesc" in err
+
+
+def test_rolling_counter_gaps_are_counted_as_the_bridge_does(diff, diff_log):
+    cfg, p = diff
+    model = cfg.drive.model
+    clean = replay(diff_log, p, model)
+    # whole cycles lost on the wire (both wheels' encoder frames), while the robot moves at a constant twist
+    cycle = [round((m.timestamp - START) * RATE) for m in diff_log]
+    lost_cycles = {k for k in set(cycle) if k % 50 == 25 and k / RATE > LEAD + 0.1}
+    gappy = [m for m, k in zip(diff_log, cycle, strict=True)
+             if not (m.arbitration_id in (0x201, 0x202) and k in lost_cycles)]
+    assert len(lost_cycles) > 5 and len(diff_log) - len(gappy) == 2 * len(lost_cycles)
+    res = replay(gappy, p, model)
+    # the frame after each gap reveals it: counted bad and not used, as Bridge._on_frames does
+    assert res.bad == {"counter": 2 * len(lost_cycles)}
+    assert res.used == len(gappy) - 2 * len(lost_cycles)
+    assert res.steps == clean.steps - 2 * len(lost_cycles)  # two sets merge into the step after each gap
+    # position counters telescope: the heading does not depend on the lost frames; the position only through
+    # how the (tick-quantised, so not quite constant) step twists compose into arcs: ~1e-7 m here
+    assert abs(res.pose.theta - clean.pose.theta) < 1e-12
+    assert math.hypot(res.pose.x - clean.pose.x, res.pose.y - clean.pose.y) < 1e-6

@@ -305,10 +305,12 @@ def _renumber(p, msgs: list[can.Message], can_id: int) -> list[can.Message]:
 
 
 @pytest.mark.parametrize("kind, reason, bad", [
-    ("crc", "crc", {"crc": 1}),
-    ("counter", "counter", {}),  # replay() does not check rolling counters: same result, but not ours
-    ("bad_dlc", "bad_dlc", {"bad_dlc": 1}),
-    ("range", "range", {"range": 1}),
+    # a frame refused for its CRC, DLC or range is missing from the rolling-counter sequence: the next one of
+    # that id counts as a counter error too, as in the bridge (not after the very first frame of the id)
+    ("crc", "crc", {"crc": 1, "counter": 1}),
+    ("counter", "counter", {"counter": 1}),
+    ("bad_dlc", "bad_dlc", {"bad_dlc": 1, "counter": 1}),
+    ("range", "range", {"range": 1, "counter": 1}),
     ("range_first", "range", {"range": 1}),
     ("irregular", "twice within a set", {}),
     ("same_stamp", "MIN_STEP", {}),
