@@ -12,7 +12,7 @@ integrated over Δt. Wheels whose frames carry no position use their velocity si
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -64,6 +64,25 @@ class OdometryStep:
     wheel_residuals: np.ndarray | None  # per wheel, unweighted; None on the fixed-geometry fast path
     wheel_speeds: tuple[float, ...]  # ψ̇ per wheel over the step [rad/s]
     raw_residual: float | None = None  # unweighted residual over all wheels [m/s]
+
+
+def _positional_new(cls):
+    """``cls(*fields)`` for a slotted dataclass without ``__init__`` (a frozen one's ``__init__`` sets every field
+    through ``object.__setattr__``: ~1.3 µs for OdometryStep, ~0.5 µs this way); the class itself if it has a
+    ``__post_init__`` (nothing may be skipped). Same object, same fields: tested equal to the constructor."""
+    names = [f.name for f in fields(cls)]
+    if hasattr(cls, "__post_init__") or getattr(cls, "__slots__", None) is None:
+        return cls
+    setters = [getattr(cls, n).__set__ for n in names]
+    src = ", ".join(f"a{i}" for i in range(len(names)))
+    body = "".join(f"    s{i}(o, a{i})\n" for i in range(len(names)))
+    namespace = {"new": object.__new__, "cls": cls, **{f"s{i}": f for i, f in enumerate(setters)}}
+    exec(f"def make({src}):\n    o = new(cls)\n{body}    return o\n", namespace)  # noqa: S102
+    return namespace["make"]
+
+
+_new_step = _positional_new(OdometryStep)
+_new_twist = _positional_new(Twist2D)
 
 
 class Estimator:
@@ -207,8 +226,9 @@ class Estimator:
         dt = stamp - self._last_step_stamp
         if dt < MIN_STEP:
             return None  # keep pending travel for the next set
-        speeds = tuple(w.pending / dt for w in self.wheels)
-        for w in self.wheels:
+        wheels = self.wheels
+        speeds = tuple([w.pending / dt for w in wheels])
+        for w in wheels:
             w.pending = 0.0
         if self._fast and self.weights is None:  # fixed geometry: precomputed gains, no numpy per step
             vx, vy, wz, residual = self.model.forward_fixed(speeds)
@@ -224,10 +244,10 @@ class Estimator:
             vx, vy, wz = float(fk.twist[0]), float(fk.twist[1]), float(fk.twist[2])
             residual, wheel_res = fk.residual, fk.wheel_residuals
             raw = float(math.sqrt(wheel_res @ wheel_res))
-        twist = Twist2D(vx, vy, wz)
-        self.pose = integrate(self.pose, twist, dt, self.integration)
+        twist = _new_twist(vx, vy, wz)
+        self.pose = pose = integrate(self.pose, twist, dt, self.integration)
         self.twist = twist
         self._last_step_stamp = stamp
-        self.seq += 1
-        self.last = OdometryStep(stamp, self.seq, self.pose, twist, dt, residual, wheel_res, speeds, raw)
-        return self.last
+        self.seq = seq = self.seq + 1
+        self.last = last = _new_step(stamp, seq, pose, twist, dt, residual, wheel_res, speeds, raw)
+        return last

@@ -53,6 +53,7 @@ __all__ = [
     "HostCommand",
     "Protocol",
     "ProtocolSpec",
+    "RxLayout",
     "RxMessage",
     "WheelLink",
     "WheelProtocol",
@@ -214,6 +215,41 @@ class RxMessage:
 
 
 @dataclass(frozen=True, slots=True)
+class RxLayout:
+    """How the decoded tuple of one rx message becomes :class:`Feedback` fields: the table the generic
+    handler (:meth:`Protocol.decode`) and the fused ingest path (``amrbridge/ingest.py``) both read.
+
+    ``unpack(data)`` is the message's precompiled decoder (tuple in DBC signal order; raises RangeViolation),
+    ``crc(data)`` its CRC-8 over ``data[:-1]`` or None, ``error(reason, what, signal=None)`` builds the
+    FrameError of this frame. Indices are positions in the decoded tuple, -1 when the message has no such
+    signal; ``*_factor`` converts the physical DBC value to SI. ``counter_spec``: the wheel's tick counter
+    when ``position`` is one (then Feedback.raw_count is the raw position), else None."""
+
+    key: int  # arbitration id | EXT_FLAG for 29-bit ids
+    source: int  # index in Protocol.rx_messages
+    wheel: int
+    kind: FeedbackKind
+    length: int
+    crc: Callable[[bytes], int] | None
+    unpack: Callable[[bytes], tuple]
+    error: Callable[..., FrameError]
+    position: int
+    position_factor: float
+    velocity: int
+    velocity_factor: float
+    steering_angle: int
+    steering_angle_factor: float
+    steering_rate: int
+    steering_rate_factor: float
+    state: int
+    error_code: int
+    enabled_state: int | None
+    counter: int
+    flags: tuple[tuple[int, int], ...]  # (index, FeedbackStatus bit)
+    counter_spec: CounterSpec | None
+
+
+@dataclass(frozen=True, slots=True)
 class WheelProtocol:
     """A wheel's resolved mapping: ``messages`` is the effective key → DBC name mapping."""
 
@@ -254,16 +290,30 @@ class CounterChecker:
         mod = self._modulus[s]
         if 1 <= (c - last) % mod <= 1 + self._allowed:
             return fb
-        rx = self._rx[s]
-        raise FrameError(FrameError.COUNTER,
-                         f"{rx.can_id} {rx.name}: rolling counter {last} -> {c}, expected {(last + 1) % mod}",
-                         arbitration_id=rx.can_id.arbitration_id, is_extended_id=rx.can_id.is_extended_id,
-                         frame=rx.name)
+        raise self.error(s, last, c)
+
+    def error(self, source: int, last: int, counter: int) -> FrameError:
+        """The FrameError("counter") of rx message ``source`` seeing ``counter`` after ``last``."""
+        rx, mod = self._rx[source], self._modulus[source]
+        return FrameError(FrameError.COUNTER,
+                          f"{rx.can_id} {rx.name}: rolling counter {last} -> {counter}, expected {(last + 1) % mod}",
+                          arbitration_id=rx.can_id.arbitration_id, is_extended_id=rx.can_id.is_extended_id,
+                          frame=rx.name)
+
+    @property
+    def allowed_skips(self) -> int:
+        return self._allowed
+
+    @property
+    def last_counters(self) -> list[int | None]:
+        """The last counter seen per rx message (None: none yet), the very list :meth:`check` updates; it
+        stays the same object across :meth:`reset`, so a fused ingest path (amrbridge/ingest.py) can hold it."""
+        return self._last
 
     def reset(self, source: int | None = None) -> None:
         """Forget the last counter of one rx message (``source``) or of all (e.g. after a bus restart)."""
         if source is None:
-            self._last = [None] * len(self._rx)
+            self._last[:] = [None] * len(self._rx)  # in place: see last_counters
         else:
             self._last[source] = None
 
@@ -387,6 +437,7 @@ class Protocol:
     _estop: tuple[_Frame, ...] = field(repr=False)
     _host_heartbeat: tuple[tuple[_Frame, str | None], ...] = field(repr=False)
     _commands: dict[int, _CmdPlan] = field(repr=False)
+    rx_layouts: tuple[RxLayout, ...] = field(default=(), repr=False)  # in rx_messages order
 
     # ---- bridge side -------------------------------------------------------------------------------
 
@@ -599,40 +650,47 @@ def _state_value(frame: _Frame, signal: str, state: int | str) -> int:
 # --------------------------------------------------------------------------------------------------------
 
 
-def _rx_handler(plan: _RxPlan, wheel: int, enabled_state: int | None,
-                counter: CounterSpec | None) -> Callable[[bytes, float], Feedback]:
+def _rx_layout(plan: _RxPlan, key: int, wheel: int, enabled_state: int | None,
+               counter: CounterSpec | None) -> RxLayout:
     frame = plan.frame
-    unpack = frame.decoder.unpack
     names = frame.decoder.names
-    length = frame.message.length
-    crc = frame.crc
-    kind, source = plan.kind, plan.source
 
-    def index(key: str) -> tuple[int, float]:
-        role = plan.roles.get(key)
+    def index(role_key: str) -> tuple[int, float]:
+        role = plan.roles.get(role_key)
         return (-1, 0.0) if role is None else (names.index(role.signal), role.factor)
 
     i_pos, k_pos = index("position")
     i_vel, k_vel = index("velocity")
     i_ang, k_ang = index("steering_angle")
     i_rate, k_rate = index("steering_rate")
-    i_state, _ = index("heartbeat_state")
-    i_err, _ = index("heartbeat_error")
-    i_cnt = names.index(frame.counter) if frame.counter else -1
-    flags = tuple((names.index(signal), bit) for signal, bit in plan.flags)
-    spec = counter if i_pos >= 0 else None
+    return RxLayout(key, plan.source, wheel, plan.kind, frame.message.length, frame.crc, frame.decoder.unpack,
+                    frame.error, i_pos, k_pos, i_vel, k_vel, i_ang, k_ang, i_rate, k_rate,
+                    index("heartbeat_state")[0], index("heartbeat_error")[0], enabled_state,
+                    names.index(frame.counter) if frame.counter else -1,
+                    tuple((names.index(signal), bit) for signal, bit in plan.flags),
+                    counter if i_pos >= 0 else None)
+
+
+def _rx_handler(lay: RxLayout) -> Callable[[bytes, float], Feedback]:
+    unpack, length, crc, error = lay.unpack, lay.length, lay.crc, lay.error
+    wheel, kind, source, enabled_state = lay.wheel, lay.kind, lay.source, lay.enabled_state
+    i_pos, k_pos, i_vel, k_vel = lay.position, lay.position_factor, lay.velocity, lay.velocity_factor
+    i_ang, k_ang = lay.steering_angle, lay.steering_angle_factor
+    i_rate, k_rate = lay.steering_rate, lay.steering_rate_factor
+    i_state, i_err, i_cnt, flags = lay.state, lay.error_code, lay.counter, lay.flags
+    spec = lay.counter_spec
     counting = spec is not None
     new = tuple.__new__
 
     def handle(data: bytes, timestamp: float) -> Feedback:
         if len(data) != length:
-            raise frame.error(FrameError.BAD_DLC, f"expected {length} data bytes, got {len(data)}")
+            raise error(FrameError.BAD_DLC, f"expected {length} data bytes, got {len(data)}")
         if crc is not None and crc(data) != data[-1]:
-            raise frame.error(FrameError.CRC, f"CRC 0x{data[-1]:02X} != computed 0x{crc(data):02X}")
+            raise error(FrameError.CRC, f"CRC 0x{data[-1]:02X} != computed 0x{crc(data):02X}")
         try:
             v = unpack(data)
         except RangeViolation as e:
-            raise frame.error(FrameError.RANGE, str(e), e.name) from None
+            raise error(FrameError.RANGE, str(e), e.name) from None
         pos = raw = vel = ang = rate = state = err = cnt = None
         if i_pos >= 0:
             pos = v[i_pos] * k_pos
@@ -700,6 +758,7 @@ class _Compiler:
         self.rx_plans: list[_RxPlan] = []
         self.rx_meta: list[RxMessage] = []
         self.handlers: dict[int, Callable[[bytes, float], Feedback]] = {}
+        self.layouts: list[RxLayout] = []
         self.commands: dict[str, dict[str, Any]] = {}  # message -> command plan parts
         self.estop: dict[str, _Frame] = {}
         self.host_hb: dict[str, tuple[_Frame, str | None]] = {}
@@ -743,7 +802,7 @@ class _Compiler:
         tx_ids = tuple(sorted({p.frame.can_id for p in commands.values()}))
         return Protocol(self.spec.profile, str(self.path), self.db, tuple(wheels), tuple(self.rx_meta),
                         tx_ids, self.handlers, tuple(plans), tuple(self.estop.values()),
-                        tuple(self.host_hb.values()), commands)
+                        tuple(self.host_hb.values()), commands, tuple(self.layouts))
 
     def wheel(self, i: int) -> tuple[WheelProtocol, _WheelPlan]:
         spec, link = self.spec, self.spec.wheels[i]
@@ -899,8 +958,10 @@ class _Compiler:
             self.rx_meta.append(RxMessage(cid, msg.name, i, kind, msg.length,
                                           msg.cycle_time / 1000.0 if msg.cycle_time else None,
                                           frame.counter_modulus, frame.decoder.fast))
-            self.handlers[cid.key] = _rx_handler(plan, i, values.get("heartbeat_enabled_state"),
-                                                 counter_spec if "position" in roles else None)
+            layout = _rx_layout(plan, cid.key, i, values.get("heartbeat_enabled_state"),
+                                counter_spec if "position" in roles else None)
+            self.layouts.append(layout)
+            self.handlers[cid.key] = _rx_handler(layout)
 
         # tx frames
         tx: dict[str, _Frame] = {}

@@ -32,10 +32,11 @@ import numpy as np
 
 from amrbridge import messages
 from amrbridge.can.bus import FrameReader, open_bus_from_section, send
-from amrbridge.can.protocol import FeedbackKind, FrameError, Protocol, compile_protocol
+from amrbridge.can.protocol import EXT_FLAG, FeedbackKind, FrameError, Protocol, compile_protocol
 from amrbridge.config import Config
 from amrbridge.errors import LinkError
 from amrbridge.estimator import Estimator, ImplausibleFeedback, OdometryStep
+from amrbridge.ingest import encoder_handlers
 from amrbridge.kinematics.wheels import WheelType
 from amrbridge.safety import Action, CommandGate, Infeasible, SlipFlag, TrackingCheck, redundancy, residual_check
 from amrbridge.service.handoff import LatestSlot, to_loop
@@ -104,6 +105,8 @@ class Bridge:
         self._pose_pub_step: OdometryStep | None = None
         self._odom_encoder = messages.OdometryEncoder(config.control.frame_id, config.control.child_frame_id)
         self._checker = self.protocol.new_counter_checker()
+        # encoder frames: decode + counter check + wheel update fused per message id (amrbridge/ingest.py)
+        self._fused = encoder_handlers(self.protocol, self._checker, self.estimator, self._last_rx)
         self._cmd_slot: LatestSlot | None = None
         self._bus_ok = False
 
@@ -220,11 +223,24 @@ class Bridge:
     # ------------------------------------------------------------------ CAN input (on the loop)
     def _on_frames(self, batch: list[can.Message]) -> None:
         protocol, est, c = self.protocol, self.estimator, self.counters
+        fused = self._fused
         now = time.monotonic()
         c.frames += len(batch)
         for msg in batch:
             if msg.is_error_frame:
                 c.error_frames += 1
+                continue
+            handle = fused.get(msg.arbitration_id | EXT_FLAG if msg.is_extended_id else msg.arbitration_id)
+            if handle is not None:  # an encoder frame: the same checks and state changes as below, fused
+                try:
+                    step = handle(msg.data, msg.timestamp, now)
+                except (FrameError, ImplausibleFeedback) as exc:
+                    c.bad_frames[exc.reason] += 1
+                    self.last_error = str(exc)
+                    continue
+                c.feedback += 1
+                if step is not None:
+                    self._on_step(step)
                 continue
             try:
                 fb = self._checker.check(protocol.decode(msg.arbitration_id, msg.is_extended_id, msg.data,
