@@ -489,8 +489,43 @@ async def breakdown(cfg_name: str, args, rep: Reporter) -> None:
                    cum_us_per_frame=round(ct / n * 1e6, 3), note="own time under cProfile")
 
 
+def core(names: list[str], args, rep: Reporter) -> None:
+    """The bridge's per-frame core alone: ``Bridge._on_frames`` on prebuilt batches of a Bridge that is never
+    entered (no bus, no Zenoh: nothing publishes). ``fused`` is the default path, ``generic`` the same bridge
+    with the fused encoder handlers switched off (the reference path), measured alternately in one process."""
+    import gc
+
+    from amrbridge import Bridge
+
+    for name in names:
+        cfg = common.bench_config(name)
+        frames = common.flatten(FeedbackSource(cfg, rate=1000.0).sets(args.core_sets))
+        batches = common.batches(frames, args.batch)
+        bridge = Bridge(cfg)
+        fused = bridge._fused
+        runs: dict[str, list[float]] = {"fused": [], "generic": []}
+        for _ in range(args.runs):
+            for variant in runs:
+                bridge._fused = fused if variant == "fused" else {}
+                bridge._checker.reset()
+                bridge.estimator.rebaseline()
+                gc.collect()
+                t = time.thread_time()
+                for b in batches:
+                    bridge._on_frames(b)
+                runs[variant].append((time.thread_time() - t) / len(frames) * 1e6)
+        assert not bridge.counters.bad_frames, bridge.counters.bad_frames
+        for variant, vals in runs.items():
+            rep.figure(f"core.{name}.{variant}.cpu_per_frame", vals, "us", config=name, frames=len(frames),
+                       note="Bridge._on_frames, prebuilt batches, no publishing (thread CPU)")
+        rep.figure(f"core.{name}.ratio.generic_over_fused",
+                   [g / f for g, f in zip(runs["generic"], runs["fused"], strict=True)], "x", config=name)
+
+
 async def amain(args) -> None:
     rep = Reporter("ingest", args.out)
+    if args.core:
+        core(args.core, args, rep)
     for name in args.configs:
         await Bench(name, args, rep).run()
     if args.breakdown_sets:
@@ -506,21 +541,28 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--paced-seconds", type=float, default=None)
     p.add_argument("--batch", type=int, default=64, help="frames per _on_frames call at maximum rate (direct)")
     p.add_argument("--breakdown-sets", type=int, default=None)
+    p.add_argument("--core", default="mecanum,vesc_differential,skid_steer,differential",
+                   help="configs for the per-frame core figure (no publishing); empty = skip")
+    p.add_argument("--core-sets", type=int, default=None)
     p.add_argument("--profile-top", type=int, default=12)
     args = p.parse_args(argv)
     common.limit_blas_threads(args.blas_threads or None)
     args.configs = [c for c in args.configs.split(",") if c]
+    args.core = [c for c in args.core.split(",") if c]
     if args.quick:
         args.configs = args.configs[:1]
         args.runs = args.runs or 1
         args.sets = args.sets or 200
         args.paced_seconds = args.paced_seconds or 0.1
         args.breakdown_sets = 100 if args.breakdown_sets is None else args.breakdown_sets
+        args.core = args.core[:1]
+        args.core_sets = args.core_sets or 100
         args.profile_top = 5
     args.runs = args.runs or 5
     args.sets = args.sets or 8000
     args.paced_seconds = args.paced_seconds or 1.5
     args.breakdown_sets = 5000 if args.breakdown_sets is None else args.breakdown_sets
+    args.core_sets = args.core_sets or 5000
     logging.basicConfig(level=logging.CRITICAL)
     asyncio.run(amain(args))
     return 0

@@ -20,7 +20,8 @@ BENCH = ROOT / "benchmarks"
 EXPECTED = {
     "ingest": ["skid_steer.max.direct.cpu_per_frame", "skid_steer.max.naive.cpu_per_frame",
                "skid_steer.max.ratio.naive_over_direct", "skid_steer.paced.e2e.cpu_per_frame",
-               "breakdown.skid_steer.step.forward", "profile.skid_steer."],
+               "breakdown.skid_steer.step.forward", "profile.skid_steer.",
+               "core.mecanum.fused.cpu_per_frame", "core.mecanum.ratio.generic_over_fused"],
     "latency": ["pose.every_2ms.p99", "cmd.control_1000hz.p99"],
     "bench_replay": ["replay.file.frames_per_s", "cantools.memory.frames_per_s", "ratio.replay_over_cantools",
                      "check.fast_vs_replay", "profile."],
