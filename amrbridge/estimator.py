@@ -12,14 +12,14 @@ integrated over Δt. Wheels whose frames carry no position use their velocity si
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
 from amrbridge.errors import ProtocolError
 from amrbridge.kinematics.model import DriveModel
 from amrbridge.kinematics.wheels import WheelType
-from amrbridge.odometry import Integration, Pose2D, Twist2D, integrate
+from amrbridge.odometry import Integration, Pose2D, Twist2D, integrate, positional_new
 
 #: A step shorter than this (s) is merged into the next one: two sets with the same stamp give no speed.
 MIN_STEP = 1e-5
@@ -66,23 +66,8 @@ class OdometryStep:
     raw_residual: float | None = None  # unweighted residual over all wheels [m/s]
 
 
-def _positional_new(cls):
-    """``cls(*fields)`` for a slotted dataclass without ``__init__`` (a frozen one's ``__init__`` sets every field
-    through ``object.__setattr__``: ~1.3 µs for OdometryStep, ~0.5 µs this way); the class itself if it has a
-    ``__post_init__`` (nothing may be skipped). Same object, same fields: tested equal to the constructor."""
-    names = [f.name for f in fields(cls)]
-    if hasattr(cls, "__post_init__") or getattr(cls, "__slots__", None) is None:
-        return cls
-    setters = [getattr(cls, n).__set__ for n in names]
-    src = ", ".join(f"a{i}" for i in range(len(names)))
-    body = "".join(f"    s{i}(o, a{i})\n" for i in range(len(names)))
-    namespace = {"new": object.__new__, "cls": cls, **{f"s{i}": f for i, f in enumerate(setters)}}
-    exec(f"def make({src}):\n    o = new(cls)\n{body}    return o\n", namespace)  # noqa: S102
-    return namespace["make"]
-
-
-_new_step = _positional_new(OdometryStep)
-_new_twist = _positional_new(Twist2D)
+_new_step = positional_new(OdometryStep)
+_new_twist = positional_new(Twist2D)
 
 
 class Estimator:

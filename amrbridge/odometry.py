@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from enum import Enum
 from typing import Final
 
@@ -68,6 +68,24 @@ class Integration(Enum):
     EXACT = "exact"  #: closed-form SE(2) exponential: exact for a constant body twist
     RK2 = "rk2"  #: heading at the midpoint of the step; global error O(dt²)
     EULER = "euler"  #: heading at the start of the step; global error O(dt)
+
+
+def positional_new(cls):
+    """``cls(*fields)`` for a slotted dataclass without ``__init__`` (a frozen one's ``__init__`` sets every field
+    through ``object.__setattr__``: ~1.3 µs for OdometryStep, ~0.5 µs this way); the class itself if it has a
+    ``__post_init__`` (nothing may be skipped). Same object, same fields: tested equal to the constructor."""
+    names = [f.name for f in fields(cls)]
+    if hasattr(cls, "__post_init__") or getattr(cls, "__slots__", None) is None:
+        return cls
+    setters = [getattr(cls, n).__set__ for n in names]
+    src = ", ".join(f"a{i}" for i in range(len(names)))
+    body = "".join(f"    s{i}(o, a{i})\n" for i in range(len(names)))
+    namespace = {"new": object.__new__, "cls": cls, **{f"s{i}": f for i, f in enumerate(setters)}}
+    exec(f"def make({src}):\n    o = new(cls)\n{body}    return o\n", namespace)  # noqa: S102
+    return namespace["make"]
+
+
+_new_pose = positional_new(Pose2D)
 
 
 def normalize_angle(angle: float) -> float:
@@ -128,7 +146,7 @@ def integrate(pose: Pose2D, twist: Twist2D, dt: float, method: Integration = Int
     else:
         raise ValueError(f"method must be an Integration, got {method!r}")
     c, s = math.cos(ref), math.sin(ref)
-    return Pose2D(x + c * dxb - s * dyb, y + s * dxb + c * dyb, normalize_angle(th + dth))
+    return _new_pose(x + c * dxb - s * dyb, y + s * dxb + c * dyb, normalize_angle(th + dth))
 
 
 def integrate_many(

@@ -417,3 +417,19 @@ def test_fast_record_constructors_equal_the_dataclass_constructors():
     assert type(st_) is OdometryStep and st_ == OdometryStep(*args) and hash(st_) == hash(OdometryStep(*args))
     with pytest.raises(dataclasses.FrozenInstanceError):
         st_.seq = 4
+    from amrbridge.odometry import _new_pose, positional_new
+
+    pose = _new_pose(1.0, -2.0, 0.25)
+    assert type(pose) is Pose2D and pose == Pose2D(1.0, -2.0, 0.25) and hash(pose) == hash(Pose2D(1.0, -2.0, 0.25))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        pose.x = 0.0
+
+    @dataclasses.dataclass(frozen=True, slots=True)
+    class Checked:
+        v: float
+
+        def __post_init__(self) -> None:
+            if self.v < 0:
+                raise ValueError("negative")
+
+    assert positional_new(Checked) is Checked  # a __post_init__ is never skipped

@@ -87,7 +87,8 @@ class Bridge:
                                        config.safety.tracking.window, config.safety.tracking.acceleration)
         self.flags: dict[str, SlipFlag] = {}  # slip checks flagged right now, by check name
         self._commanded = np.zeros(n)  # wheel speeds last sent [rad/s]
-        self._commanded_list = [0.0] * n  # the same as plain floats, for the per-step checks
+        self._commanded_list = [0.0] * n  # the same as plain floats, for the tracking check
+        self._tracked_poses = 0  # counters.poses when the tracking check last ran
         self._last_notes: tuple[str, ...] = ()
         self._setpoint_counter = [0] * n
         self._hb_counter = 0
@@ -292,7 +293,7 @@ class Bridge:
             zio.odom.put(self._odom_encoder.encode(step.stamp, p.x, p.y, p.theta, t.vx, t.vy, t.wz))
 
     def _slip_checks(self, step: OdometryStep) -> None:
-        """Checks 3 (residual) and 4 (commanded vs measured) on every odometry step."""
+        """Check 3 (residual) on every odometry step; check 4 runs on the control tick (_tracking_check)."""
         sc = self.config.safety
         flag = None
         if self._redundant:
@@ -308,8 +309,17 @@ class Bridge:
                 w = np.ones(self.model.n_wheels)
                 w[self.model.wheel_names.index(flag.wheel)] = 0.0
             self.estimator.weights = w
+
+    def _tracking_check(self, now: float) -> None:
+        """Check 4 (commanded vs measured), on the control tick: a check over a 0.5 s window needs no per-frame
+        rate, and the odometry step is the per-frame hot path. Only after odometry moved on since the last tick:
+        after a feedback loss the last measured speeds are stale and would look like a stall."""
+        poses = self.counters.poses
+        if poses == self._tracked_poses:
+            return
+        self._tracked_poses = poses
         measured = [w.velocity for w in self.estimator.wheels]
-        tflags = self._tracking.update(time.monotonic(), self._commanded_list, measured)
+        tflags = self._tracking.update(now, self._commanded_list, measured)
         self._set_flag("tracking", tflags[0] if tflags else None)
 
     def _set_flag(self, check: str, flag: SlipFlag | None) -> None:
@@ -515,6 +525,7 @@ class Bridge:
             last_step = now
             self._control_beat = now
             self._check_faults(now)
+            self._tracking_check(now)
             cmd = self._cmd
             if cmd is not None and timeout > 0 and now - self._cmd_time > timeout:
                 cmd = self._cmd = None  # cmd_vel_timeout: zero until a fresh command arrives

@@ -1,4 +1,5 @@
-"""A fresh cmd_vel is acted on at once, not at the next control tick (``control.immediate_commands``).
+"""The control loop: a fresh cmd_vel is acted on at once, not at the next tick (``control.immediate_commands``),
+and slip check 4 runs on the tick.
 
 The control rate is set to 0.5 Hz (a tick every 2 s) so "at once" and "at the next tick" are seconds apart:
 the bounds below hold on a loaded machine. The setpoint frames are watched on the bus by a second
@@ -167,3 +168,25 @@ async def test_an_early_step_and_the_tick_after_share_the_acceleration_budget():
         bridge.stop()
         await runner
         await bridge.__aexit__(None, None, None)
+
+
+def test_tracking_check_runs_on_the_tick_only_when_odometry_moved_on():
+    # check 4 on the control tick: stale speeds after a feedback loss must not look like a stall
+    bridge = Bridge(test_config())  # never entered: no bus, no Zenoh
+    window = bridge.config.safety.tracking.window
+    for w in bridge.estimator.wheels:
+        w.velocity = 0.0
+    bridge._tracking_check(0.0)  # no step yet: nothing to compare
+    bridge.counters.poses = 1
+    bridge._tracking_check(0.0)  # starts from the measured speeds
+    bridge._commanded_list = [5.0, 5.0]  # commanded; the wheels stay at 0 (stalled)
+    t = 0.0
+    while t < 3 * window:  # feedback lost: no odometry step, so no verdict
+        t += 0.02
+        bridge._tracking_check(t)
+    assert "tracking" not in bridge.flags
+    while t < 6 * window and "tracking" not in bridge.flags:  # steps again: the stall is seen
+        t += 0.02
+        bridge.counters.poses += 1
+        bridge._tracking_check(t)
+    assert bridge.flags["tracking"].wheel in bridge.model.wheel_names
