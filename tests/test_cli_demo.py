@@ -26,5 +26,7 @@ def test_demo_runs_and_odometry_follows_truth(capsys, tmp_path):
     assert code == 0
     summary = json.loads(out[-1])
     assert summary["legs"] == 10 and summary["drive"] == "differential"
-    assert summary["final_error_m"] < 0.05  # encoder odometry vs the simulator's true wheel motion
+    # encoder odometry vs the simulator's true wheel motion, compared once both are at rest
+    assert summary["at_rest"] is True
+    assert summary["final_error_m"] < 0.05
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

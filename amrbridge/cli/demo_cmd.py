@@ -3,7 +3,9 @@
 Everything real but the wheels: the bridge and the firmware simulator run in this process on a virtual
 bus, and the demo sends its commands over a Zenoh client session to the bridge, exactly as teleop would.
 The manoeuvres adapt to the drive: drives that can turn in place do so at the square's corners, the others
-drive an arc; a synchro drive (which cannot rotate) translates along both paths.
+drive an arc; a synchro drive (which cannot rotate) translates along both paths. Each leg prints odometry
+and truth as the leg ends (while moving, so the odometry trails by the frames in flight); the summary's
+``final_error_m`` compares them once the robot has stopped (``at_rest``), which is the odometry's own error.
 """
 
 from __future__ import annotations
@@ -118,15 +120,32 @@ async def run_demo(args: argparse.Namespace) -> dict:
                 report.append(row)
                 print(f"{name:20s} odom ({p.x:+.3f}, {p.y:+.3f}, {p.theta:+.3f})   "
                       f"truth ({t.x:+.3f}, {t.y:+.3f}, {t.theta:+.3f})   error {row['error_m']:.3f} m", flush=True)
-            pub.put(json.dumps({"vx": 0.0, "vy": 0.0, "wz": 0.0}))
+            # compare at rest: while moving, the odometry trails the truth by the frames still in flight
+            # (tens of ms on a loaded machine: centimetres at 0.8 m/s)
+            zero = json.dumps({"vx": 0.0, "vy": 0.0, "wz": 0.0})
+            end = loop.time() + 5.0
+            still = 0
+            while still < 5 and loop.time() < end:
+                pub.put(zero)
+                await asyncio.sleep(0.05)
+                tw, est = bridge.firmware.truth_twist, bridge.estimator.twist
+                at_rest = max(abs(tw.vx), abs(tw.vy), abs(tw.wz), abs(est.vx), abs(est.vy), abs(est.wz)) < 1e-6
+                still = still + 1 if at_rest else 0
+            p, t = bridge.pose, bridge.firmware.truth_pose
+            at_rest_row = {"odom": [round(p.x, 4), round(p.y, 4), round(p.theta, 4)],
+                           "truth": [round(t.x, 4), round(t.y, 4), round(t.theta, 4)],
+                           "error_m": round(math.hypot(p.x - t.x, p.y - t.y), 4), "at_rest": still >= 5}
+            print(f"{'stopped':20s} odom ({p.x:+.3f}, {p.y:+.3f}, {p.theta:+.3f})   "
+                  f"truth ({t.x:+.3f}, {t.y:+.3f}, {t.theta:+.3f})   error {at_rest_row['error_m']:.3f} m", flush=True)
         finally:
             pub.undeclare()
             await asyncio.to_thread(session.close)
             bridge.stop()
             await runner
-    final = report[-1]
+    final = at_rest_row
     summary = {"drive": args.drive, "legs": len(report), "final_odom": final["odom"], "final_truth": final["truth"],
-               "final_error_m": final["error_m"], "max_error_m": max(r["error_m"] for r in report)}
+               "final_error_m": final["error_m"], "at_rest": final["at_rest"],
+               "max_error_m": max(r["error_m"] for r in report)}
     if args.plot:
         _plot(args.plot, args.drive, path_odom, path_truth)
         summary["plot"] = args.plot
