@@ -124,6 +124,15 @@ async def test_every_drive_follows_a_command_and_odometry_matches_truth(path, po
             await drive(client, tuple(twist), 1.5)
             await wait_for(lambda: np.abs(bridge.estimator.twist.vx) + abs(bridge.estimator.twist.wz) > 0.05,
                            5, "motion")
+
+            def at_rest() -> bool:
+                tw, est = bridge.firmware.truth_twist, bridge.estimator.twist
+                # the simulated wheels' first-order lag decays towards 0 without reaching it
+                return max(abs(tw.vx), abs(tw.vy), abs(tw.wz), abs(est.vx), abs(est.vy), abs(est.wz)) < 1e-6
+
+            # commands stopped: cmd_vel_timeout zeroes the setpoints and the wheels run down. Compare at rest:
+            # while moving, the odometry trails the truth by the frames still in flight
+            await wait_for(at_rest, 15, "robot and odometry at rest")
             est, truth = bridge.estimator.pose, bridge.firmware.truth_pose
             status = await asyncio.to_thread(client.get, "status")
         finally:
@@ -135,7 +144,7 @@ async def test_every_drive_follows_a_command_and_odometry_matches_truth(path, po
     # the direction of motion is the commanded one
     moved = np.array([est.x, est.y, est.theta])
     assert float(moved @ twist) > 0
-    # odometry from the encoders agrees with the simulator's ground truth (same instant ± one frame period)
+    # odometry from the encoders agrees with the simulator's ground truth
     assert math.hypot(est.x - truth.x, est.y - truth.y) < 0.03 + 0.05 * travelled, (est, truth)
     assert abs(est.theta - truth.theta) < 0.05 + 0.05 * abs(truth.theta)
     assert status["state"] == "running" and status["counters"]["bad_frames"] == {}
