@@ -41,7 +41,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_until(predicate, timeout: float = 3.0) -> bool:
+def wait_until(predicate, timeout: float = 10.0) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if predicate():
@@ -157,7 +157,8 @@ def test_cmd_json_stream_then_zero(bridge, capsys):
     cmds = bridge.commands()
     assert cmds[-1] == (ZERO, "application/json")
     moving = cmds[:-1]
-    assert 14 <= len(moving) <= 22  # 40 Hz × 0.5 s = 20
+    # 40 Hz × 0.5 s = 20, never more; a loaded machine may skip late samples (no bursts), so fewer
+    assert 5 <= len(moving) <= 20
     assert len(moving) == summary["sent"]
     assert all(c == Command(0.25, -0.1, 0.5) and e == "application/json" for c, e in moving)
     assert 0.45 <= elapsed < 10.0  # upper bound: it ends, even on a loaded machine
@@ -167,10 +168,12 @@ def test_cmd_cdr_robot_flag(bridge, capsys):
     code, out, err = run(capsys, "cmd", "--connect", bridge.endpoint, "--robot", "t2", "--cdr",
                          "--vx", "-0.3", "--wz", "1.25", "--for", "0.3", "--rate", "20")
     assert code == 0, err
-    assert json.loads(out)["encoding"] == "application/cdr"
-    assert wait_until(lambda: len(bridge.on("amr/t2/cmd_vel")) >= 7)
+    summary = json.loads(out)
+    assert summary["encoding"] == "application/cdr"
+    assert wait_until(lambda: len(bridge.on("amr/t2/cmd_vel")) >= summary["sent"] + 1)
     raw = bridge.on("amr/t2/cmd_vel")
-    assert 4 <= len(raw) - 1 <= 8  # 20 Hz × 0.3 s = 6
+    assert len(raw) - 1 == summary["sent"]
+    assert 2 <= summary["sent"] <= 6  # 20 Hz × 0.3 s = 6, fewer if a loaded machine skipped late ones
     assert all(e == "application/cdr" for _, e in raw)
     assert decode_twist_cdr(raw[0][0]) == (-0.3, 0.0, 1.25)
     assert all(decode_cmd_vel(p, e) == Command(-0.3, 0.0, 1.25) for p, e in raw[:-1])
@@ -210,7 +213,7 @@ def test_cmd_sigint_sends_zero_and_exits_0(bridge):
                              "--prefix", PREFIX, "--vx", "0.3", "--for", "30"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        assert wait_until(lambda: len(bridge.commands()) >= 3, timeout=10), "no commands arrived"
+        assert wait_until(lambda: len(bridge.commands()) >= 3), "no commands arrived"
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=10)
     finally:

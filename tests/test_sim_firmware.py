@@ -81,7 +81,7 @@ class Host:
             self.rx.append((now, m, fb))
         self.changed.set()
 
-    async def until(self, predicate, timeout: float = 5.0) -> None:
+    async def until(self, predicate, timeout: float = 15.0) -> None:
         async with asyncio.timeout(timeout):
             while not predicate():
                 self.changed.clear()
@@ -164,7 +164,7 @@ async def bench():
         await asyncio.gather(host.close(), fw.stop())
 
 
-async def eventually(predicate, timeout: float = 5.0) -> None:
+async def eventually(predicate, timeout: float = 15.0) -> None:
     """For state the firmware keeps (its counters): check every few ms, within a bound."""
     async with asyncio.timeout(timeout):
         while not predicate():

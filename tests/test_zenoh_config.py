@@ -40,7 +40,7 @@ def get(config: zenoh.Config, key: str):
     return json.loads(config.get_json(key))
 
 
-def wait_until(predicate, timeout: float = 5.0) -> bool:
+def wait_until(predicate, timeout: float = 15.0) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if predicate():

@@ -177,7 +177,7 @@ def operator_drives(robot: Robot, operator: zenoh.Session) -> None:
         "the operator's cmd_vel never reached the bridge"
     assert publish_until(lambda: operator.put(key("estop"), b'{"clear": true}'), robot.estop, b'{"clear": true}')
     operator.delete(key("cmd_vel"))
-    assert wait_until(lambda: ("delete", b"") in robot.cmd_vel.items, 5.0)
+    assert wait_until(lambda: ("delete", b"") in robot.cmd_vel.items)
     pub.undeclare()
 
 

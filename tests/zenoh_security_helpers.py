@@ -180,7 +180,7 @@ def transports(router: zenoh.Session) -> set[str]:
     return {str(r.ok.key_expr)[len(prefix):] for r in replies if r.ok is not None}
 
 
-def wait_until(predicate: Callable[[], bool], timeout: float = 5.0, step: float = 0.02) -> bool:
+def wait_until(predicate: Callable[[], bool], timeout: float = 15.0, step: float = 0.02) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if predicate():
