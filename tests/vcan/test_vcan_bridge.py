@@ -223,7 +223,7 @@ def test_bridge_and_simulator_processes_and_zero_setpoints_on_sigterm(tmp_path, 
         if bridge is not None:
             stop(bridge)
         stop(sim)
-    assert 0.3 <= moved < 0.4
+    assert 0.3 <= moved < 0.5  # it stops at 0.3 m; the rest is the pose stream's lag (generous for a loaded VM)
 
 
 def test_interface_down_and_up_faults_then_resumes_without_a_jump(tmp_path, can_receivers):
@@ -237,7 +237,8 @@ def test_interface_down_and_up_faults_then_resumes_without_a_jump(tmp_path, can_
         client = open_client(port, SLOW)
         wait_until(lambda: bool(client.poses), SLOW, "the first pose", bridge)
         drive_forward(client, bridge, 0.1)  # move a little so that a jump would show
-        time.sleep(1.0)  # let the robot come to rest (cmd_vel_timeout 0.3 s)
+        # let the robot come to rest (cmd_vel_timeout 0.3 s, then the wheels run down)
+        wait_until(lambda: all(abs(p["vx"]) < 1e-3 for p in client.poses[-10:]), SLOW, "the robot at rest", bridge)
         x_rest = client.poses[-1]["x"]
         subprocess.run(["ip", "link", "set", "down", "vcan0"], check=True, timeout=30)
         time.sleep(1.0)  # frames received before the link went down are still processed and published
