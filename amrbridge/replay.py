@@ -12,6 +12,7 @@ trajectory goes into ``array('d')`` columns (contiguous C doubles, exposed as nu
 
 from __future__ import annotations
 
+import math
 from array import array
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -21,7 +22,7 @@ import can
 import numpy as np
 
 from amrbridge.can.protocol import EXT_FLAG, FeedbackKind, FrameError, Protocol
-from amrbridge.estimator import Estimator
+from amrbridge.estimator import Estimator, ImplausibleFeedback
 from amrbridge.kinematics.model import DriveModel
 from amrbridge.odometry import Integration, Pose2D
 
@@ -83,16 +84,18 @@ class ReplayResult:
 
 def replay(frames: Iterable[can.Message], protocol: Protocol, model: DriveModel,
            integration: Integration = Integration.EXACT,
-           progress: Callable[[int], None] | None = None) -> ReplayResult:
+           progress: Callable[[int], None] | None = None, *, max_speed: float = math.inf) -> ReplayResult:
     """Run recorded frames through decode → :class:`Estimator` → integration, in log order.
 
-    Frames are checked as the bridge checks them (DLC, CRC, ranges, rolling counters: a frame whose counter
+    Frames are checked as the bridge checks them: DLC, CRC, ranges, rolling counters (a frame whose counter
     did not advance by one counts as ``bad["counter"]`` and is not used; a position counter loses no travel by
-    it). Encoder frames feed :meth:`Estimator.on_encoder` (tick counters unwrapped across wrap-around), steering
-    frames :meth:`Estimator.on_steering`; heartbeats are decoded (so a corrupted one counts as bad) but do
-    not move the pose. A wheel whose mapping has a position signal is tracked by position only: its
-    velocity-only frames (VESC ``STATUS`` next to ``STATUS_5``) are decoded and counted as used but not fed
-    to the estimator, which would otherwise add the same travel twice (it integrates velocity-only frames).
+    it), and feedback faster than ``max_speed`` [rad/s] (the config's ``control.max_feedback_speed``) counts
+    as ``bad["implausible"]``, the wheel re-baselined. Encoder frames feed :meth:`Estimator.on_encoder` (tick
+    counters unwrapped across wrap-around), steering frames :meth:`Estimator.on_steering`; heartbeats are
+    decoded (so a corrupted one counts as bad) but do not move the pose. A wheel whose mapping has a position
+    signal is tracked by position only: its velocity-only frames (VESC ``STATUS`` next to ``STATUS_5``) are
+    decoded and counted as used but not fed to the estimator, which would otherwise add the same travel twice
+    (it integrates velocity-only frames).
 
     ``progress(frames_read)`` is called every :data:`PROGRESS_EVERY` frames and once at the end.
 
@@ -102,7 +105,7 @@ def replay(frames: Iterable[can.Message], protocol: Protocol, model: DriveModel,
     """
     if len(protocol.wheels) != model.n_wheels:
         raise ValueError(f"protocol has {len(protocol.wheels)} wheels, the drive model {model.n_wheels}")
-    est = Estimator(model, integration)
+    est = Estimator(model, integration, max_speed=max_speed)
     on_encoder, on_steering = est.on_encoder, est.on_steering
     decode = protocol.decode
     check = protocol.new_counter_checker().check  # as the bridge: a rolling-counter gap or repeat is bad
@@ -133,14 +136,15 @@ def replay(frames: Iterable[can.Message], protocol: Protocol, model: DriveModel,
         except FrameError as e:
             bad[e.reason] = bad.get(e.reason, 0) + 1
             continue
-        used += 1
         kind = fb.kind
-        if kind is encoder:
-            wheel = fb.wheel
-            if fb.position_rad is None and position_tracked[wheel]:
+        if kind is encoder and not (fb.position_rad is None and position_tracked[fb.wheel]):
+            try:
+                step = on_encoder(fb.wheel, fb.timestamp, raw_count=fb.raw_count, counter_spec=fb.counter_spec,
+                                  position=fb.position_rad, velocity=fb.velocity_rad_s, status=fb.status)
+            except ImplausibleFeedback as e:
+                bad[e.reason] = bad.get(e.reason, 0) + 1
                 continue
-            step = on_encoder(wheel, fb.timestamp, raw_count=fb.raw_count, counter_spec=fb.counter_spec,
-                              position=fb.position_rad, velocity=fb.velocity_rad_s, status=fb.status)
+            used += 1
             if step is not None:
                 pose, tw = step.pose, step.twist
                 at(step.stamp)
@@ -150,8 +154,10 @@ def replay(frames: Iterable[can.Message], protocol: Protocol, model: DriveModel,
                 avx(tw.vx)
                 avy(tw.vy)
                 awz(tw.wz)
-        elif kind is steering:
-            on_steering(fb.wheel, fb.timestamp, fb.steering_rad)
+        else:
+            used += 1
+            if kind is steering:
+                on_steering(fb.wheel, fb.timestamp, fb.steering_rad)
     if msg is not None:
         last_stamp = msg.timestamp
     if progress is not None:

@@ -47,7 +47,7 @@ from cantools.database.conversion import IdentityConversion
 
 from amrbridge.can.fastdecode import _J1850, RangeViolation, _Bits, _Field, _layout, _needs_check, _scaling
 from amrbridge.can.protocol import _CHECKED, EXT_FLAG, TAU, FeedbackKind, Protocol
-from amrbridge.estimator import MIN_STEP
+from amrbridge.estimator import JUMP_WINDOW, MIN_STEP
 from amrbridge.kinematics.model import DriveModel
 from amrbridge.kinematics.wheels import WheelType
 from amrbridge.odometry import SMALL_ANGLE, Integration, Pose2D
@@ -70,15 +70,16 @@ class NotApplicable(Exception):
 
 
 def replay_fast(path: str | Path, protocol: Protocol, model: DriveModel,
-                integration: Integration = Integration.EXACT, *,
+                integration: Integration = Integration.EXACT, *, max_speed: float = math.inf,
                 explain: Callable[[str], None] | None = None) -> ReplayResult | None:
     """:func:`amrbridge.replay.replay` of the candump log ``path`` (``.log`` or ``.log.gz``), vectorised.
 
+    ``max_speed`` as in replay(): a log with feedback it would refuse as implausible is left to replay().
     Returns None when an assumption of the module docstring does not hold; the reason goes to ``explain``
     (if given) and to this module's logger at debug level.
     """
     try:
-        return _replay(Path(path), protocol, model, integration)
+        return _replay(Path(path), protocol, model, integration, max_speed)
     except NotApplicable as exc:
         log.debug("replay_fast not applicable to %s: %s", path, exc)
         if explain is not None:
@@ -86,10 +87,11 @@ def replay_fast(path: str | Path, protocol: Protocol, model: DriveModel,
         return None
 
 
-def _replay(path: Path, protocol: Protocol, model: DriveModel, integration: Integration) -> ReplayResult:
+def _replay(path: Path, protocol: Protocol, model: DriveModel, integration: Integration,
+            max_speed: float = math.inf) -> ReplayResult:
     sources = _sources(protocol, model)  # before reading: a drive we cannot reproduce costs nothing
     frames = parse(_read(path))
-    used, feeds = _decode(frames, protocol, sources)
+    used, feeds = _decode(frames, protocol, sources, max_speed)
     t, pose, twist = _odometry(frames.stamp, feeds, model, integration)
     n = len(frames.stamp)
     final = Pose2D(float(pose[-1, 0]), float(pose[-1, 1]), float(pose[-1, 2])) if len(t) else Pose2D(0.0, 0.0, 0.0)
@@ -336,7 +338,8 @@ class _Source:
     modulus: int | None
     position: object | None  # the position signal of a position message, else None (not fed)
     factor: float  # SI per physical unit of the position
-    velocity: object | None  # the velocity signal fed alongside the position (NaN is refused there)
+    velocity: object | None  # the velocity signal fed alongside the position (checked for plausibility)
+    velocity_factor: float  # rad/s per physical unit of the velocity
     ticks: object | None  # CounterSpec of a tick counter
 
 
@@ -366,13 +369,13 @@ def _sources(protocol: Protocol, model: DriveModel) -> list[_Source]:
         checked = tuple((signals[r.signal], b) for k, r in rx.roles.items()
                         if k in _CHECKED and (b := _needs_check(signals[r.signal])) is not None)
         position = velocity = ticks = None
-        factor = 0.0
+        factor = velocity_factor = 0.0
         if rx.kind is FeedbackKind.ENCODER:
             if "position" in rx.roles:
                 position, factor = signals[rx.roles["position"].signal], rx.roles["position"].factor
                 ticks = protocol.wheels[wheel].counter
                 if "velocity" in rx.roles:
-                    velocity = signals[rx.roles["velocity"].signal]
+                    velocity, velocity_factor = signals[rx.roles["velocity"].signal], rx.roles["velocity"].factor
                 position_of[wheel] += 1
             elif "position" not in protocol.wheels[wheel].messages:
                 raise NotApplicable(f"{message.name}: velocity-only feedback (integrated over time)")
@@ -384,7 +387,8 @@ def _sources(protocol: Protocol, model: DriveModel) -> list[_Source]:
             crc_init = state
         counter = signals[frame.counter] if frame.counter else None
         out.append(_Source(index, meta.can_id.key, message.name, wheel, message.length, frame, crc_init,
-                           checked, counter, frame.counter_modulus, position, factor, velocity, ticks))
+                           checked, counter, frame.counter_modulus, position, factor, velocity, velocity_factor,
+                           ticks))
     if position_of != [1] * model.n_wheels:
         raise NotApplicable("a wheel without exactly one position message")
     return out
@@ -395,7 +399,8 @@ class _Feed(NamedTuple):
     delta: np.ndarray  # wheel rotation [rad] from each frame to the next (len(frames) - 1)
 
 
-def _decode(frames: Frames, protocol: Protocol, sources: list[_Source]) -> tuple[int, list[_Feed]]:
+def _decode(frames: Frames, protocol: Protocol, sources: list[_Source],
+            max_speed: float = math.inf) -> tuple[int, list[_Feed]]:
     """Check every consumed frame as replay()'s decoder does; (frames used, per wheel its position feed)."""
     keys = np.array(sorted(s.key for s in sources), dtype=np.int64)
     index = np.array([s.index for s in sorted(sources, key=lambda s: s.key)], dtype=np.int64)
@@ -414,7 +419,7 @@ def _decode(frames: Frames, protocol: Protocol, sources: list[_Source]) -> tuple
         rows = frames.data[idx]
         _check(src, rows)
         if src.position is not None:
-            feeds[src.wheel] = _Feed(idx, _deltas(src, rows))
+            feeds[src.wheel] = _Feed(idx, _deltas(src, rows, frames.stamp[idx], max_speed))
     return used, feeds
 
 
@@ -468,20 +473,29 @@ def _values(rows: np.ndarray, signal, src: _Source) -> np.ndarray:
     return value
 
 
-def _deltas(src: _Source, rows: np.ndarray) -> np.ndarray:
-    """Wheel rotation between consecutive position frames, with the estimator's arithmetic."""
-    if src.velocity is not None and np.any(np.isnan(_values(rows, src.velocity, src))):
-        raise NotApplicable(f"{src.name}: NaN speed (the estimator refuses it)")
+def _deltas(src: _Source, rows: np.ndarray, stamps: np.ndarray, max_speed: float) -> np.ndarray:
+    """Wheel rotation between consecutive position frames, with the estimator's arithmetic and its
+    plausibility checks (Estimator.on_encoder: speed ≤ max_speed, also refusing NaN; a step ≤ 2·max_speed·window)."""
+    if src.velocity is not None:
+        speed = _values(rows, src.velocity, src) * src.velocity_factor
+        if not np.all(np.abs(speed) <= max_speed):
+            raise NotApplicable(f"{src.name}: a speed beyond {max_speed} rad/s or NaN (implausible)")
     value = _values(rows, src.position, src)
     spec = src.ticks
     if spec is None:  # an angle: Δ of (value × factor), as on_encoder(position=…)
         pos = value * src.factor
-        return pos[1:] - pos[:-1]
-    if value.dtype.kind != "i" or spec.bits > 62:
-        raise NotApplicable(f"{src.name}: tick counter not a small integer")
-    d = (value[1:] - value[:-1]) & ((1 << spec.bits) - 1)  # CounterSpec.delta: shortest way round
-    d = np.where(d >> (spec.bits - 1), d - (1 << spec.bits), d)
-    return spec.direction * d * TAU / spec.ticks_per_wheel_rev  # CounterSpec.delta_rad, same order
+        delta = pos[1:] - pos[:-1]
+    else:
+        if value.dtype.kind != "i" or spec.bits > 62:
+            raise NotApplicable(f"{src.name}: tick counter not a small integer")
+        d = (value[1:] - value[:-1]) & ((1 << spec.bits) - 1)  # CounterSpec.delta: shortest way round
+        d = np.where(d >> (spec.bits - 1), d - (1 << spec.bits), d)
+        delta = spec.direction * d * TAU / spec.ticks_per_wheel_rev  # CounterSpec.delta_rad, same order
+    if math.isfinite(max_speed):
+        window = np.maximum(JUMP_WINDOW, np.diff(stamps))
+        if not np.all(np.abs(delta) <= 2.0 * max_speed * window):
+            raise NotApplicable(f"{src.name}: a position step faster than {max_speed} rad/s (implausible)")
+    return delta
 
 
 # ---------------------------------------------------------------------------------------------- odometry

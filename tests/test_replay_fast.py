@@ -422,3 +422,33 @@ def test_cli_fast_path_output_files(capsys, tmp_path, logs):
     assert a.shape == b.shape and a.shape[0] > 290 and np.allclose(a, b, rtol=0, atol=1e-9)
     code, _, err = run(capsys, "replay", "-c", CFG / "skid_steer.yaml", path, "--progress")
     assert code == 0 and err.startswith("\r[") and "100.0%" in err and err.endswith("\n")
+
+
+@pytest.mark.parametrize("signal, change, implausible", [
+    # motor rev/s: inside the DBC range (±1000), beyond max_feedback_speed at the wheel (900 / 10 · 2π = 565 rad/s)
+    ("Vel_Estimate", lambda v: 900.0, 1),
+    ("Pos_Estimate", lambda v: v + 1000.0, 2),  # a jump there and one back: each re-baselines the wheel
+])
+def test_implausible_feedback_is_counted_and_left_to_the_exact_path(tmp_path, capsys, logs, signal, change,
+                                                                     implausible):
+    cfg, p, msgs, _ = logs["mecanum"]  # ODrive: float payloads, no CRC — what the plausibility check is for
+    db, model, max_speed = p.database, cfg.drive.model, cfg.control.max_feedback_speed
+    enc = db.get_message_by_name(p.wheels[0].messages["feedback"])
+    j = next(j for j, m in enumerate(msgs) if m.arbitration_id == enc.frame_id and m.timestamp > START + 1)
+    values = db.decode_message(enc.frame_id, bytes(msgs[j].data))
+    values[signal] = change(values[signal])
+    msgs = list(msgs)
+    msgs[j] = can.Message(timestamp=msgs[j].timestamp, arbitration_id=enc.frame_id, is_extended_id=False,
+                          data=enc.encode(values))
+    clean = replay(logs["mecanum"][2], p, model, max_speed=max_speed)
+    want = replay(msgs, p, model, max_speed=max_speed)
+    assert want.bad == {"implausible": implausible} and want.used == clean.used - implausible
+    assert math.hypot(want.pose.x - clean.pose.x, want.pose.y - clean.pose.y) < 0.05  # no 1000-rev jump
+    path = write_log(tmp_path / "implausible.log", msgs)
+    reasons: list[str] = []
+    assert replay_fast(path, p, model, max_speed=max_speed, explain=reasons.append) is None
+    assert len(reasons) == 1 and "implausible" in reasons[0], reasons
+    assert replay_fast(path, p, model) is not None  # without a bound there is nothing to refuse
+    code, out, _ = run(capsys, "replay", "-c", CFG / "mecanum.yaml", path, "-q")
+    assert code == 0 and json.loads(out)["bad"] == {"implausible": implausible}
+    assert_cli_same(capsys, CFG / "mecanum.yaml", path, fast_path=False)

@@ -60,7 +60,7 @@ def main(args: argparse.Namespace) -> int:
         try:
             with reader:
                 result = replay(reader, protocol, cfg.drive.model, cfg.drive.odometry.integration,
-                                progress=bar)
+                                progress=bar, max_speed=cfg.control.max_feedback_speed)
         except Exception as exc:  # python-can's readers raise whatever their parser hits on a malformed file
             if bar is not None:
                 bar.clear()
@@ -96,6 +96,7 @@ def _fast(path: Path, protocol, cfg, args: argparse.Namespace):
     from amrbridge.replay_fast import replay_fast
 
     result = replay_fast(path, protocol, cfg.drive.model, cfg.drive.odometry.integration,
+                         max_speed=cfg.control.max_feedback_speed,
                          explain=lambda reason: explain(f"the fast path does not apply: {reason}"))
     if result is not None and args.verbose:
         print("replay: fast path (vectorised candump reader and batch decode)", file=sys.stderr)
