@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import socket
+import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 
 from amrbridge.config import Config, load_config
@@ -30,3 +32,14 @@ def test_config(path: str | Path | None = None, *, port: int | None = None, chan
 
 
 test_config.__test__ = False  # a helper, not a test
+
+
+def wait_until(predicate: Callable[[], object], timeout: float = 15.0, step: float = 0.01) -> bool:
+    """Poll ``predicate`` (from a plain thread) until it is true or ``timeout`` s passed; its last verdict.
+    The bound is generous: it only costs time when the test is failing anyway."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(step)
+    return bool(predicate())

@@ -9,6 +9,7 @@ virtual-bus object, stamped on arrival.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import json
 import threading
@@ -65,12 +66,23 @@ class Watch:
         self.bus.shutdown()
 
 
-async def running(cfg):
-    bridge = Bridge(cfg, simulate=True)
-    await bridge.__aenter__()
-    runner = asyncio.create_task(bridge.run())
-    await wait_for(lambda: bridge.state is State.RUNNING, 20, "running")
-    return bridge, runner
+@contextlib.asynccontextmanager
+async def running(cfg, port: int):
+    """The bridge with its simulator, running; the bus watched; a Zenoh client to command it."""
+    async with Bridge(cfg, simulate=True) as bridge:
+        runner = asyncio.create_task(bridge.run())
+        watch = client = None
+        try:
+            await wait_for(lambda: bridge.state is State.RUNNING, 20, "running")
+            watch, client = Watch(bridge), Client(port, bridge.config.key_prefix)
+            yield bridge, watch, client
+        finally:
+            if watch is not None:
+                watch.close()
+            if client is not None:
+                client.close()
+            bridge.stop()
+            await runner
 
 
 async def just_after_a_tick(watch: Watch) -> float:
@@ -82,9 +94,7 @@ async def just_after_a_tick(watch: Watch) -> float:
 
 async def test_fresh_command_goes_out_at_once_and_a_burst_waits_for_the_tick():
     port = free_port()
-    bridge, runner = await running(slow_config(port))
-    watch, client = Watch(bridge), Client(port, bridge.config.key_prefix)
-    try:
+    async with running(slow_config(port), port) as (bridge, watch, client):
         assert bridge._immediate
         tick = await just_after_a_tick(watch)
         t_put = time.monotonic()
@@ -103,12 +113,6 @@ async def test_fresh_command_goes_out_at_once_and_a_burst_waits_for_the_tick():
         # the tick after uses the newest command (0.3 m/s): a faster wheel than the first early step
         await wait_for(lambda: watch.after(t_early), 3 * PERIOD + 10, "the next tick")
         assert watch.after(t_early)[0][1] > speed
-    finally:
-        watch.close()
-        client.close()
-        bridge.stop()
-        await runner
-        await bridge.__aexit__(None, None, None)
 
 
 @pytest.mark.parametrize("why", ["config off", "jerk limit"])
@@ -119,9 +123,7 @@ async def test_without_immediate_commands_the_command_waits_for_the_tick(why):
         x = AxisLimits(max_velocity=1.0, max_acceleration=5.0, max_jerk=50.0)
         cfg = dataclasses.replace(cfg, limits=dataclasses.replace(
             cfg.limits, linear=dataclasses.replace(cfg.limits.linear, x=x)))
-    bridge, runner = await running(cfg)
-    watch, client = Watch(bridge), Client(port, bridge.config.key_prefix)
-    try:
+    async with running(cfg, port) as (bridge, watch, client):
         assert not bridge._immediate
         await just_after_a_tick(watch)
         t_put = time.monotonic()
@@ -131,12 +133,6 @@ async def test_without_immediate_commands_the_command_waits_for_the_tick(why):
         t_moving = next(f for f in watch.after(t_put) if f[1] > 0)[0]
         # the tick comes ~PERIOD after the last one: it cannot come early
         assert t_moving - t_put > PERIOD / 4
-    finally:
-        watch.close()
-        client.close()
-        bridge.stop()
-        await runner
-        await bridge.__aexit__(None, None, None)
 
 
 async def test_an_early_step_and_the_tick_after_share_the_acceleration_budget():
@@ -146,9 +142,7 @@ async def test_an_early_step_and_the_tick_after_share_the_acceleration_budget():
     cfg = dataclasses.replace(cfg, limits=dataclasses.replace(cfg.limits, linear=dataclasses.replace(
         cfg.limits.linear, x=AxisLimits(max_acceleration=a))))
     r = cfg.drive.model.wheels[0].radius
-    bridge, runner = await running(cfg)
-    watch, client = Watch(bridge), Client(port, bridge.config.key_prefix)
-    try:
+    async with running(cfg, port) as (bridge, watch, client):
         assert bridge._immediate
         tick = await just_after_a_tick(watch)
         t_put = time.monotonic()
@@ -162,12 +156,6 @@ async def test_an_early_step_and_the_tick_after_share_the_acceleration_budget():
         speed_next = watch.after(t_early)[0][1]
         assert speed_early < speed_next
         assert speed_next * r == pytest.approx(0.4, abs=1e-3)  # ~2 s after the early step: ramp done
-    finally:
-        watch.close()
-        client.close()
-        bridge.stop()
-        await runner
-        await bridge.__aexit__(None, None, None)
 
 
 def test_tracking_check_runs_on_the_tick_only_when_odometry_moved_on():

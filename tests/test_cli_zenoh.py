@@ -24,6 +24,7 @@ from amrbridge.cli import main, pose_cmd
 from amrbridge.errors import LinkError
 from amrbridge.messages import Command, EstopAction, decode_cmd_vel, decode_estop, decode_twist_cdr
 from amrbridge.transport import loopback_config, open_session
+from tests.helpers import wait_until
 
 ROOT = Path(__file__).resolve().parents[1]
 PREFIX = "amr/t1"
@@ -39,15 +40,6 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def wait_until(predicate, timeout: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
 
 
 class StandIn:

@@ -9,7 +9,6 @@ import asyncio
 import json
 import socket
 import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -25,6 +24,7 @@ from amrbridge.transport import (
     open_session,
     parse_endpoint,
 )
+from tests.helpers import wait_until
 
 MULTICAST = "scouting/multicast/enabled"
 
@@ -38,15 +38,6 @@ def free_port() -> int:
 def get(config: zenoh.Config, key: str):
     """``Config.get_json`` returns JSON text, not a Python value."""
     return json.loads(config.get_json(key))
-
-
-def wait_until(predicate, timeout: float = 15.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
 
 
 @pytest.fixture

@@ -63,12 +63,12 @@ from zenoh_security_helpers import (
     router_mtls_config,
     transports,
     usrpwd_client_config,
-    wait_until,
 )
 
 from amrbridge.errors import LinkError
 from amrbridge.service.zenoh_io import ZenohEndpoints
 from amrbridge.transport import build_config, from_mapping, open_session
+from tests.helpers import wait_until
 
 #: How long a message that should not arrive is given to arrive anyway, after the control message.
 NEGATIVE_WAIT = 1.0

@@ -180,15 +180,6 @@ def transports(router: zenoh.Session) -> set[str]:
     return {str(r.ok.key_expr)[len(prefix):] for r in replies if r.ok is not None}
 
 
-def wait_until(predicate: Callable[[], bool], timeout: float = 15.0, step: float = 0.02) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(step)
-    return predicate()
-
-
 class Inbox:
     """Collects ``(key, payload)`` of samples or of ``(payload, encoding, is_delete)`` bridge callbacks."""
 

@@ -50,6 +50,12 @@ class Limits:
                                          rule="gt0")
     steering: SteeringLimits = spec(factory=SteeringLimits)
 
+    @property
+    def jerk_limited(self) -> bool:
+        """A jerk limit on any axis: its second difference assumes equal control steps."""
+        return any(a.max_jerk is not None or a.min_jerk is not None
+                   for a in (self.linear.x, self.linear.y, self.angular.z))
+
 
 @dataclass(frozen=True)
 class CommandCaps:

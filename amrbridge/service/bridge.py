@@ -96,10 +96,7 @@ class Bridge:
         self._cmd: messages.Command | None = None
         self._cmd_time = -math.inf
         # a fresh command wakes the control loop early, unless a jerk limit needs equal steps
-        lim = config.limits
-        jerk = any(a.max_jerk is not None or a.min_jerk is not None
-                   for a in (lim.linear.x, lim.linear.y, lim.angular.z))
-        self._immediate = config.control.immediate_commands and not jerk
+        self._immediate = config.control.immediate_commands and not config.limits.jerk_limited
         self._wake = asyncio.Event()
         self._estop = False
         self._control_beat = time.monotonic()
@@ -276,7 +273,8 @@ class Bridge:
             self._set_running()
             if self._steer_idx:  # start the flip rule from where the wheels really point
                 self.gate.headings = np.array([self.estimator.wheels[i].steering for i in self._steer_idx])
-        self._slip_checks(step)
+        if self._redundant:  # more measurements than degrees of freedom: check 3 can see a slipping wheel
+            self._slip_checks(step)
         if self.config.control.publish_rate is None:
             self._publish_pose(step)
         else:
@@ -293,15 +291,13 @@ class Bridge:
             zio.odom.put(self._odom_encoder.encode(step.stamp, p.x, p.y, p.theta, t.vx, t.vy, t.wz))
 
     def _slip_checks(self, step: OdometryStep) -> None:
-        """Check 3 (residual) on every odometry step; check 4 runs on the control tick (_tracking_check)."""
+        """Check 3 (residual) on every odometry step of a redundant drive; check 4 runs on the control tick."""
         sc = self.config.safety
-        flag = None
-        if self._redundant:
-            steering = self.estimator.steering if self._steer_idx else None
-            # unweighted: a wheel the odometry already ignores must keep being seen by the check
-            raw = step.raw_residual if step.raw_residual is not None else step.residual
-            flag = None if raw <= sc.residual.threshold else residual_check(
-                self.model, step.wheel_speeds, steering, raw, sc.residual.threshold)
+        steering = self.estimator.steering if self._steer_idx else None
+        # unweighted: a wheel the odometry already ignores must keep being seen by the check
+        raw = step.raw_residual if step.raw_residual is not None else step.residual
+        flag = None if raw <= sc.residual.threshold else residual_check(
+            self.model, step.wheel_speeds, steering, raw, sc.residual.threshold)
         self._set_flag("residual", flag)
         if sc.residual.downweight:
             w = None
