@@ -170,9 +170,9 @@ def corrupted_stream(name: str, seed: int, n_sets: int, *, wrap: bool = False, p
 
 def bridges(name: str) -> tuple[Bridge, Bridge]:
     generic = Bridge(CONFIGS[name], protocol=PROTOCOLS[name])
-    generic._fused = {}  # every frame through Protocol.decode → CounterChecker.check → Estimator.on_encoder
+    generic.feedback._fused = {}  # every frame through Protocol.decode → CounterChecker.check → Estimator.on_encoder
     fused = Bridge(CONFIGS[name], protocol=PROTOCOLS[name])
-    assert fused._fused, f"{name}: no fused handler"
+    assert fused.feedback._fused, f"{name}: no fused handler"
     return generic, fused
 
 
@@ -276,7 +276,7 @@ def test_every_config_has_fused_handlers_for_exactly_its_encoder_messages():
         b = Bridge(CONFIGS[name], protocol=proto)
         want = {lay.key for lay in proto.rx_layouts if lay.kind is FeedbackKind.ENCODER}
         assert all(lay.state < 0 and lay.error_code < 0 for lay in proto.rx_layouts if lay.key in want)
-        assert set(b._fused) == want, name
+        assert set(b.feedback._fused) == want, name
         assert len(proto.rx_layouts) == len(proto.rx_messages)
         assert [lay.source for lay in proto.rx_layouts] == list(range(len(proto.rx_messages)))
 
@@ -292,7 +292,7 @@ def test_valid_frames_same_state_and_the_fused_path_is_taken(name, monkeypatch):
             return h(*a)
         return wrapper
 
-    fused._fused = {k: counted(h) for k, h in fused._fused.items()}
+    fused.feedback._fused = {k: counted(h) for k, h in fused.feedback._fused.items()}
     stream = Stream(name, random.Random(1))
     frames = [f for _ in range(300) for f in stream.set()]
     clock = FakeClock()
@@ -302,7 +302,7 @@ def test_valid_frames_same_state_and_the_fused_path_is_taken(name, monkeypatch):
     clock.t = 1000.0
     for i in range(0, len(frames), 16):
         fused._on_frames(frames[i:i + 16])
-    n_enc = sum(1 for f in frames if key(f) in fused._fused)
+    n_enc = sum(1 for f in frames if key(f) in fused.feedback._fused)
     assert calls["n"] == n_enc > 0
     assert not generic.counters.bad_frames and generic.counters.poses > 250
     assert bridge_state(fused) == bridge_state(generic)

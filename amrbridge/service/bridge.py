@@ -32,11 +32,11 @@ import numpy as np
 
 from amrbridge import messages
 from amrbridge.can.bus import FrameReader, open_bus_from_section, send
-from amrbridge.can.protocol import EXT_FLAG, FeedbackKind, FrameError, Protocol, compile_protocol
+from amrbridge.can.protocol import EXT_FLAG, FrameError, Protocol, compile_protocol
 from amrbridge.config import Config
 from amrbridge.errors import LinkError
-from amrbridge.estimator import Estimator, ImplausibleFeedback, OdometryStep
-from amrbridge.ingest import encoder_handlers
+from amrbridge.estimator import ImplausibleFeedback, OdometryStep
+from amrbridge.feedback import FeedbackPipeline
 from amrbridge.kinematics.wheels import WheelType
 from amrbridge.safety import Action, CommandGate, Infeasible, SlipFlag, TrackingCheck, redundancy, residual_check
 from amrbridge.service.handoff import LatestSlot, to_loop
@@ -59,8 +59,9 @@ class Bridge:
         self.model = config.drive.model
         # every frame the bridge uses is resolved now: a missing message or signal fails construction
         self.protocol: Protocol = protocol if protocol is not None else compile_protocol(config.protocol)
-        self.estimator = Estimator(self.model, config.drive.odometry.integration,
-                                   max_speed=config.control.max_feedback_speed)
+        self.feedback = FeedbackPipeline(self.protocol, self.model, integration=config.drive.odometry.integration,
+                                         max_speed=config.control.max_feedback_speed)
+        self.estimator = self.feedback.estimator
         self.counters = Counters()
         self.state = State.STOPPED
         self.last_error: str | None = None
@@ -78,9 +79,9 @@ class Bridge:
         self._steer_idx = [i for i, w in enumerate(self.model.wheels) if w.type is WheelType.STEERABLE]
         self._measured = [i for i, w in enumerate(self.model.wheels)
                           if w.measured and w.type not in (WheelType.CASTOR, WheelType.SPHERICAL)]
-        self._last_rx = np.full(n, -math.inf)  # monotonic receive time of each wheel's encoder frame
-        self._last_hb = np.full(n, -math.inf)
-        self._hb_expected = [False] * n
+        self._last_rx = self.feedback.last_rx  # monotonic receive time of each wheel's encoder frame
+        self._last_hb = self.feedback.last_hb
+        self._hb_expected = self.feedback.heartbeat_expected
         self.gate = CommandGate(self.model, config.limits, config.safety)
         self._redundant = redundancy(self.model) > 0
         self._tracking = TrackingCheck(self.model.wheel_names, config.safety.tracking.tolerance,
@@ -102,9 +103,7 @@ class Bridge:
         self._control_beat = time.monotonic()
         self._pose_pub_step: OdometryStep | None = None
         self._odom_encoder = messages.OdometryEncoder(config.control.frame_id, config.control.child_frame_id)
-        self._checker = self.protocol.new_counter_checker()
-        # encoder frames: decode + counter check + wheel update fused per message id (amrbridge/ingest.py)
-        self._fused = encoder_handlers(self.protocol, self._checker, self.estimator, self._last_rx)
+        self._checker = self.feedback.checker
         self._cmd_slot: LatestSlot | None = None
         self._bus_ok = False
 
@@ -130,16 +129,13 @@ class Bridge:
 
         loop = asyncio.get_running_loop()
         cfg = self.config
-        for rx in self.protocol.rx_messages:
-            if rx.kind is FeedbackKind.HEARTBEAT:
-                self._hb_expected[rx.wheel] = True
         if self.simulate:
             from amrbridge.sim.firmware import Firmware
 
             self.firmware = Firmware(cfg, protocol=self.protocol)
             await self.firmware.__aenter__()
         self._open_bus()
-        self._last_rx[:] = self._last_hb[:] = time.monotonic()  # timeouts count from start-up
+        self.feedback.restart_clocks(time.monotonic())  # timeouts count from start-up
         init_logging()
         self._session = await asyncio.to_thread(open_session, cfg.zenoh)
         self._zio = ZenohEndpoints(self._session, cfg.key_prefix)
@@ -220,52 +216,23 @@ class Bridge:
 
     # ------------------------------------------------------------------ CAN input (on the loop)
     def _on_frames(self, batch: list[can.Message]) -> None:
-        protocol, est, c = self.protocol, self.estimator, self.counters
-        fused = self._fused
+        on_frame, c = self.feedback.on_frame, self.counters
         now = time.monotonic()
         c.frames += len(batch)
         for msg in batch:
             if msg.is_error_frame:
                 c.error_frames += 1
                 continue
-            handle = fused.get(msg.arbitration_id | EXT_FLAG if msg.is_extended_id else msg.arbitration_id)
-            if handle is not None:  # an encoder frame: the same checks and state changes as below, fused
-                try:
-                    step = handle(msg.data, msg.timestamp, now)
-                except (FrameError, ImplausibleFeedback) as exc:
-                    c.bad_frames[exc.reason] += 1
-                    self.last_error = str(exc)
-                    continue
-                c.feedback += 1
-                if step is not None:
-                    self._on_step(step)
-                continue
             try:
-                fb = self._checker.check(protocol.decode(msg.arbitration_id, msg.is_extended_id, msg.data,
-                                                         msg.timestamp))
-            except FrameError as exc:
+                step = on_frame(msg.arbitration_id | EXT_FLAG if msg.is_extended_id else msg.arbitration_id,
+                                msg.data, msg.timestamp, now)
+            except (FrameError, ImplausibleFeedback) as exc:
                 c.bad_frames[exc.reason] += 1
                 self.last_error = str(exc)
                 continue
-            if fb.kind is FeedbackKind.ENCODER:
-                try:
-                    step = est.on_encoder(fb.wheel, fb.timestamp, raw_count=fb.raw_count,
-                                          counter_spec=fb.counter_spec, position=fb.position_rad,
-                                          velocity=fb.velocity_rad_s, status=fb.status)
-                except ImplausibleFeedback as exc:
-                    c.bad_frames[exc.reason] += 1
-                    self.last_error = str(exc)
-                    continue
-                c.feedback += 1
-                self._last_rx[fb.wheel] = now
-                if step is not None:
-                    self._on_step(step)
-                continue
             c.feedback += 1
-            if fb.kind is FeedbackKind.STEERING:
-                est.on_steering(fb.wheel, fb.timestamp, fb.steering_rad)
-            else:
-                self._last_hb[fb.wheel] = now
+            if step is not None:
+                self._on_step(step)
 
     def _on_step(self, step: OdometryStep) -> None:
         self.counters.poses += 1
@@ -354,8 +321,7 @@ class Bridge:
                 self.last_error = str(exc)
                 delay = min(delay * 2, 2.0)
                 continue
-            self.estimator.rebaseline()
-            self._checker.reset()
+            self.feedback.rebaseline()
             self.counters.reconnects += 1
             self.fault_reasons.pop("bus", None)
             log.warning("CAN bus reconnected")
