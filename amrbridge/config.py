@@ -14,97 +14,234 @@ Shape (every key but ``drive.type`` and the drive's geometry has a default)::
     safety:   {infeasible: reject, traction: {mu: 0.6}, residual: {...}, tracking: {...}}
     sim:      {time_constant: 0.05, ...}
 
+One mechanism for every section: each is a frozen dataclass whose fields declare type, default, unit,
+rule and description (``amrbridge/schema.py``), read by one loader. The drive's section is generated per
+drive type from the presets' parameter declarations (``amrbridge/kinematics/drives.py``); ``protocol`` is
+:class:`~amrbridge.can.mapping.ProtocolSection`, ``zenoh`` :class:`~amrbridge.transport.zenoh_config.ZenohSettings`,
+``limits``/``safety`` live in ``amrbridge/safety/config.py``. What depends on more than one section (the
+protocol's wheels are the drive's, the encoders must observe every motion the drive allows, ``can.options``
+must suit the interface) is checked in one place, :func:`config_from_doc`.
+
 Parameter names follow ros2_controllers where the concept is the same. Errors are ConfigError naming the
-file, line and YAML path, e.g. ``robot.yaml:14: drive.wheels[2].gamma: expected a number, got 'abc'``.
+file, line and YAML path, e.g. ``robot.yaml:14: drive.wheels[2].gamma: expected a number, got 'abc'``, or
+the command-line flag that set the value: ``--slip-wheel: sim.slip_wheel: no wheel 'middle' (…)``.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import difflib
+import functools
+import importlib
+import inspect
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeVar
+
+import numpy as np
 
 from amrbridge import schema
-from amrbridge.errors import ConfigError
-from amrbridge.kinematics.drives import PRESETS, DriveType
+from amrbridge.kinematics.drives import PRESETS, DriveType, Param
 from amrbridge.kinematics.model import Coupling, DriveModel, SteeringGroup
 from amrbridge.kinematics.wheels import Wheel, WheelType, beta_from_heading
 from amrbridge.odometry import Integration
-from amrbridge.safety.config import Limits, Safety, nan_to_none
-from amrbridge.schema import spec
+from amrbridge.safety.config import Limits, Safety
+from amrbridge.schema import NAME, Checked, Invalid, above, angle, between, non_empty, off_or_between, spec
 from amrbridge.yamldoc import YamlDoc, load_yaml, parse_yaml
 
+if TYPE_CHECKING:  # the CAN and zenoh layers' own declarations, imported when a config is loaded
+    from amrbridge.can.profiles import ProtocolSpec
+    from amrbridge.transport.zenoh_config import ZenohSettings
+
 DEFAULT_CONFIG = Path(__file__).parent / "data" / "default.yaml"
+
+#: Sane bounds of robot geometry [m]. A value outside them is a typo (1e-300, 50 for 0.50), not a robot.
+WHEEL_RADIUS = between(0.005, 2.0)
+LENGTH = between(0.01, 50.0)  # wheel separation, wheelbase, track, centre → wheel
+MOUNT = between(0.0, 50.0)  # a generic wheel's distance from the centre (0: at the centre)
 
 
 # ---------------------------------------------------------------------------------------------- sections
 @dataclass(frozen=True)
-class RobotSection:
-    name: str = spec("r1", doc="robot name; the Zenoh key prefix defaults to amr/<name>", rule="name")
+class RobotSection(Checked):
+    name: str = spec("r1", doc="robot name; the Zenoh key prefix defaults to amr/<name>", rule=NAME)
 
 
 @dataclass(frozen=True)
-class OdometrySection:
-    integration: Integration = spec(Integration.EXACT, doc="exact | rk2 | euler")
+class OdometrySection(Checked):
+    integration: Integration = spec(Integration.EXACT, doc="exact (arc) | rk2 | euler")
 
 
 @dataclass(frozen=True)
-class CanSection:
-    interface: str = spec("virtual", doc="any python-can interface: socketcan, virtual, pcan, …")
+class CanSection(Checked):
+    interface: str = spec("virtual", doc="python-can interface: socketcan, virtual, pcan, … (checked against "
+                                         "python-can's list)")
     channel: str = spec("amr0", doc="bus channel, e.g. vcan0 / can0")
     fd: bool = spec(False, doc="CAN FD")
-    bitrate: int = spec(1_000_000, unit="bit/s", doc="nominal bitrate (where the interface sets it)",
-                        rule="gt0")
+    bitrate: int = spec(1_000_000, unit="bit/s", doc="nominal bitrate (where the interface sets it; SocketCAN "
+                                                      "takes it from ip link)", rule=between(10_000, 8_000_000))
     receive_own_messages: bool = spec(False, doc="python-can receive_own_messages")
-    options: dict[str, Any] = spec(factory=dict, doc="extra keyword arguments for can.Bus")
+    options: dict[str, Any] = spec(factory=dict, doc="extra keyword arguments of the interface's python-can bus "
+                                                     "class (checked against its signature, see below)")
 
 
 @dataclass(frozen=True)
-class ControlSection:
-    control_rate: float = spec(50.0, unit="Hz", doc="setpoint frames per second", rule="gt0")
-    publish_rate: float | None = spec(None, unit="Hz",
-                                      doc="pose publish rate; null = on every complete set of feedback",
-                                      rule="gt0")
-    cmd_vel_timeout: float = spec(0.5, unit="s", doc="zero setpoints when no command for this long; 0 = off",
-                                  rule="ge0")
+class ControlSection(Checked):
+    control_rate: float = spec(50.0, unit="Hz", doc="setpoint frames per second", rule=between(0.1, 2000))
+    publish_rate: float | None = spec(None, unit="Hz", rule=between(0.1, 10_000),
+                                      doc="pose publish rate; null = on every complete set of feedback")
+    cmd_vel_timeout: float = spec(0.5, unit="s", rule=off_or_between(0.01, 60),
+                                  doc="zero setpoints when no command for this long; 0 = off")
     immediate_commands: bool = spec(True, doc="act on a fresh valid cmd_vel at once (at most once between two "
                                               "control ticks) instead of at the next tick; not while a jerk "
                                               "limit is set (its second difference assumes equal steps)")
-    feedback_timeout: float = spec(0.25, unit="s", doc="fault when a wheel's feedback is older", rule="gt0")
-    heartbeat_rate: float = spec(10.0, unit="Hz", doc="host heartbeat frames per second", rule="gt0")
+    feedback_timeout: float = spec(0.25, unit="s", doc="fault when a wheel's feedback is older",
+                                   rule=between(0.005, 60))
+    heartbeat_rate: float = spec(10.0, unit="Hz", doc="host heartbeat frames per second", rule=between(0.1, 1000))
     heartbeat_timeout: float = spec(0.5, unit="s", doc="fault when the firmware heartbeat is older",
-                                    rule="gt0")
-    status_rate: float = spec(2.0, unit="Hz", doc="status and wheels publish rate", rule="gt0")
-    max_feedback_speed: float = spec(500.0, unit="rad/s", doc="feedback faster than this is refused as "
-                                                               "implausible (corrupted frames)", rule="gt0")
+                                    rule=between(0.01, 60))
+    status_rate: float = spec(2.0, unit="Hz", doc="status and wheels publish rate", rule=between(0.1, 100))
+    max_feedback_speed: float = spec(500.0, unit="rad/s", rule=above(0, 100_000),
+                                     doc="feedback faster than this is refused as implausible (corrupted frames)")
     frame_id: str = spec("odom", doc="nav_msgs/Odometry header.frame_id")
     child_frame_id: str = spec("base_link", doc="nav_msgs/Odometry child_frame_id")
 
 
 @dataclass(frozen=True)
-class SimSection:
+class SimSection(Checked):
     """The built-in drive firmware simulator (``amrbridge sim`` and the embedded default)."""
 
-    time_constant: float = spec(0.05, unit="s", doc="first-order lag of each wheel's speed", rule="ge0")
-    max_acceleration: float = spec(20.0, unit="rad/s^2", doc="wheel acceleration limit", rule="gt0")
-    max_steering_rate: float = spec(4.0, unit="rad/s", doc="steering rate limit", rule="gt0")
-    feedback_period: float | None = spec(None, unit="s", doc="null = the DBC's cycle time", rule="gt0")
-    heartbeat_period: float = spec(0.1, unit="s", doc="drive heartbeat period", rule="gt0")
-    watchdog: float | None = spec(None, unit="s", doc="setpoint timeout of the drives; null = the profile's "
-                                                     "(amr_drive: 5 setpoint cycles, ODrive/VESC 0.1 s)", rule="gt0")
+    time_constant: float = spec(0.05, unit="s", doc="first-order lag of each wheel's speed", rule=between(0, 10))
+    max_acceleration: float = spec(20.0, unit="rad/s^2", doc="wheel acceleration limit", rule=above(0, 100_000))
+    max_steering_rate: float = spec(4.0, unit="rad/s", doc="steering rate limit", rule=above(0, 1000))
+    feedback_period: float | None = spec(None, unit="s", doc="null = the DBC's cycle time", rule=between(1e-4, 10))
+    heartbeat_period: float = spec(0.1, unit="s", doc="drive heartbeat period", rule=between(1e-3, 10))
+    watchdog: float | None = spec(None, unit="s", rule=between(1e-3, 60),
+                                  doc="setpoint timeout of the drives; null = the profile's (amr_drive: 5 setpoint "
+                                      "cycles, ODrive/VESC 0.1 s)")
     slip_wheel: str | None = spec(None, doc="fault: this wheel slips (its ground speed = slip_scale × own)")
     slip_scale: float = spec(0.5, doc="fault: ground/own speed ratio of the slipping wheel; 0 = spinning in "
-                                      "place", rule="ge0")
+                                      "place", rule=between(0, 10))
     lock_wheel: str | None = spec(None, doc="fault: this wheel is locked (encoder reads 0, it skids)")
     drop_rate: float = spec(0.0, doc="fault: probability of dropping each feedback frame", rule="unit_interval")
     stuck_encoder: str | None = spec(None, doc="fault: this wheel's encoder stops counting")
     counter_start: int | None = spec(None, doc="fault: start every encoder counter at this raw value "
                                                "(e.g. near wrap-around)")
-    latency: float = spec(0.0, unit="s", doc="fault: feedback latency", rule="ge0")
+    latency: float = spec(0.0, unit="s", doc="fault: feedback latency", rule=between(0, 10))
     heartbeat_loss: bool = spec(False, doc="fault: the drives send no heartbeat")
     seed: int = spec(1, doc="random seed of the fault injection")
+
+
+# ---------------------------------------------------------------------------------------------- drive
+@dataclass(frozen=True)
+class WheelSection(Checked):
+    """One wheel of a generic drive: the seed's wheel parameters (README, "Drive types")."""
+
+    name: str = spec(doc="unique wheel name (speed arrays, CAN mapping, status)", rule=NAME)
+    type: WheelType = spec(doc="wheel type")
+    alpha: float = spec(unit="rad", doc="α: angle of the mount point from the robot's x axis", rule=angle())
+    l: float = spec(unit="m", doc="distance kinematic centre → mount point", rule=MOUNT)  # noqa: E741 (the seed's l)
+    radius: float = spec(unit="m", doc="wheel radius r", rule=WHEEL_RADIUS)
+    beta: float | None = spec(None, unit="rad", rule=angle(),
+                              doc="β: wheel plane angle (a steerable wheel's initial one); null = 0 or from heading")
+    heading: float | None = spec(None, unit="rad", rule=angle(),
+                                 doc="instead of beta: the rolling direction from x, CCW (heading = α + β − π/2)")
+    gamma: float = spec(0.0, unit="rad", rule=angle(math.pi / 2),
+                        doc="Swedish only: roller angle to the wheel plane (0 = omni, ±45deg = mecanum)")
+    offset: float = spec(0.0, unit="m", rule=between(0, 5), doc="castor only: d_c, steering axis → contact point")
+    measured: bool | None = spec(None, doc="has an encoder that enters forward kinematics; null = true except "
+                                           "castor and spherical")
+    skid: bool = spec(False, doc="meant to slip sideways (skid-steer): not a sliding constraint in odometry")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.beta is not None and self.heading is not None:
+            raise Invalid("give beta or heading, not both", path="heading")
+
+    def wheel(self) -> Wheel:
+        return _wheel({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
+
+
+def _wheel(vals: dict[str, Any]) -> Wheel:
+    """A kinematics Wheel from declared values (beta from heading, measured by type)."""
+    heading = vals.pop("heading", None)
+    if heading is not None:
+        vals["beta"] = beta_from_heading(vals["alpha"], heading)
+    if vals.get("beta") is None:
+        vals["beta"] = 0.0
+    if vals.get("measured") is None:
+        vals["measured"] = vals["type"] not in (WheelType.CASTOR, WheelType.SPHERICAL)
+    try:
+        return Wheel(**vals)
+    except ValueError as exc:
+        raise Invalid(str(exc)) from None
+
+
+def _override_class() -> type:
+    """WheelSection with every key but ``name`` optional: a preset wheel's overrides, generated (not a twin)."""
+    types = schema.hints(WheelSection)
+    fields = []
+    for f in dataclasses.fields(WheelSection):
+        if f.name == "name":
+            fields.append((f.name, str, spec(unit="", doc="the preset wheel to change", rule=NAME)))
+        else:
+            meta = dict(f.metadata)
+            fields.append((f.name, types[f.name] | None, dataclasses.field(default=None, metadata=meta)))
+    return dataclasses.make_dataclass("WheelOverride", fields, bases=(Checked,), frozen=True,
+                                      namespace={"__module__": __name__,
+                                                 "__doc__": "Geometry overrides of one preset wheel, by name."})
+
+
+WheelOverride = _override_class()
+
+
+@dataclass(frozen=True)
+class GroupSection(Checked):
+    coupling: Coupling = spec(doc="ackermann (one ICR, one input) | parallel (all wheels turn together)")
+    wheels: tuple[str, ...] = spec(rule=non_empty(), doc="names of the steerable wheels in the group")
+
+
+_TYPE_DOC = "the drive type (README, \"Drive types\")"
+
+
+def _param_field(p: Param) -> tuple[str, type, Any]:
+    """A preset parameter as a dataclass field; lengths get the sane geometry bounds."""
+    default = dataclasses.MISSING if p.default is None else p.default
+    if p.rule == "int_ge3":
+        return p.name, int, spec(default, unit=p.unit, doc=p.description, rule=between(3, 64))
+    rule = WHEEL_RADIUS if p.name == "wheel_radius" else LENGTH if p.unit == "m" else schema.RULES.get(p.rule)
+    return p.name, float, spec(default, unit=p.unit, doc=p.description, rule=rule)
+
+
+def _preset_class(kind: DriveType) -> type:
+    params = [_param_field(p) for p in PRESETS[kind].params]
+    params.sort(key=lambda f: f[2].default is not dataclasses.MISSING)  # required ones first (stable)
+    fields = [("type", DriveType, spec(doc=_TYPE_DOC)), *params,
+              ("odometry", OdometrySection, spec(factory=OdometrySection)),
+              ("wheels", tuple[WheelOverride, ...] | None,
+               spec(None, doc="per-wheel geometry overrides of the preset, matched by name (any wheel key)")),
+              ("steering_groups", tuple[GroupSection, ...] | None,
+               spec(None, doc="replace the preset's steering couplings"))]
+    name = "".join(w.capitalize() for w in kind.value.split("_")) + "Drive"
+    return dataclasses.make_dataclass(name, fields, bases=(Checked,), frozen=True,
+                                      namespace={"__module__": __name__, "__doc__": f"drive.type: {kind.value}"})
+
+
+@dataclass(frozen=True)
+class GenericDrive(Checked):
+    """drive.type: generic — the drive is its wheel list."""
+
+    type: DriveType = spec(doc=_TYPE_DOC)
+    wheels: tuple[WheelSection, ...] = spec(rule=non_empty(), doc="the wheels, in order")
+    steering_groups: tuple[GroupSection, ...] = spec((), doc="couplings of steerable wheels (one input each)")
+    odometry: OdometrySection = spec(factory=OdometrySection)
+
+
+#: drive.type → its section class (generated from the presets' declarations).
+DRIVE_SECTIONS: Mapping[DriveType, type] = {
+    **{kind: _preset_class(kind) for kind in PRESETS}, DriveType.GENERIC: GenericDrive}
 
 
 @dataclass(frozen=True)
@@ -113,8 +250,155 @@ class DriveConfig:
     params: Mapping[str, float]
     odometry: OdometrySection
     model: DriveModel
+    section: Any = field(default=None, repr=False, compare=False)  # the YAML section (effective config)
 
 
+def _drive_section(doc: YamlDoc, m: Any) -> Any:
+    if not isinstance(m, dict):
+        raise doc.error("drive", "required: a mapping with at least 'type'")
+    if "type" not in m:
+        raise doc.error("drive.type", "required (" + " | ".join(t.value for t in DriveType) + ")")
+    try:
+        kind = schema.convert(m["type"], DriveType)
+    except Invalid as exc:
+        raise doc.error("drive.type", exc.reason) from None
+    return schema.build(DRIVE_SECTIONS[kind], m, "drive", doc)
+
+
+def drive_config(section: Any) -> DriveConfig:
+    """The drive model of a drive section. Raises Invalid relative to ``drive``."""
+    kind: DriveType = section.type
+    groups = tuple(SteeringGroup(g.coupling, g.wheels) for g in section.steering_groups or ())
+    params: dict[str, float] = {}
+    if kind is DriveType.GENERIC:
+        wheels = []
+        for i, w in enumerate(section.wheels):
+            try:
+                wheels.append(w.wheel())
+            except Invalid as exc:
+                raise Invalid(exc.reason, path=f"wheels[{i}]") from None
+    else:
+        params = {p.name: getattr(section, p.name) for p in PRESETS[kind].params}
+        try:
+            preset = PRESETS[kind].build(**params)
+        except ValueError as exc:
+            raise Invalid(str(exc)) from None
+        by_name = {w.name: w for w in preset.wheels}
+        over: dict[str, Wheel] = {}
+        for i, o in enumerate(section.wheels or ()):
+            if o.name not in by_name:
+                raise Invalid(f"no wheel '{o.name}' in a {kind.value} drive (wheels: {', '.join(by_name)})",
+                              path=f"wheels[{i}].name")
+            base = by_name[o.name]
+            vals = {f.name: getattr(base, f.name) for f in dataclasses.fields(Wheel)}
+            vals.update({f.name: getattr(o, f.name) for f in dataclasses.fields(o) if getattr(o, f.name) is not None})
+            if o.heading is not None:
+                vals.pop("beta")
+            try:
+                over[o.name] = _wheel(vals)
+            except Invalid as exc:
+                raise Invalid(exc.reason, path=f"wheels[{i}]") from None
+        wheels = [over.get(w.name, w) for w in preset.wheels]
+        if section.steering_groups is None:
+            groups = preset.groups
+    try:
+        model = DriveModel(wheels=tuple(wheels), groups=groups, name=kind.value)
+    except ValueError as exc:
+        raise Invalid(str(exc), path="wheels" if section.wheels else None) from None
+    if (lost := unobserved_motions(model)) is not None:
+        raise Invalid(lost, path="wheels" if kind is DriveType.GENERIC else None)
+    return DriveConfig(type=kind, params=params, odometry=section.odometry, model=model, section=section)
+
+
+_AXES = (("vx", (1.0, 0.0, 0.0)), ("vy", (0.0, 1.0, 0.0)), ("wz", (0.0, 0.0, 1.0)))
+
+
+def unobserved_motions(model: DriveModel) -> str | None:
+    """Why the encoders cannot observe every motion the drive allows, or None.
+
+    A motion the sliding constraints allow (``project_feasible`` of a unit twist, the mobility's
+    directions) must come back from forward kinematics of the wheel speeds and headings inverse kinematics
+    gives for it. Wheels all at one point leave rotation unobservable (forward kinematics has rank 2 while
+    the drive can turn); one wheel leaves the drive under-determined.
+    """
+    lost, rank = [], 3
+    for name, unit in _AXES:
+        xi = model.project_feasible(unit)
+        size = float(np.linalg.norm(xi))
+        if size < 1e-9:
+            continue  # not a motion of this drive
+        inv = model.inverse(xi)
+        fk = model.forward(inv.wheel_speeds, inv.steering if len(inv.steering) else None)
+        rank = min(rank, fk.rank)
+        if float(np.linalg.norm(fk.twist - xi)) > 1e-6 * size:
+            lost.append(name)
+    if not lost:
+        return None
+    d = model.degrees()
+    return (f"the wheel encoders cannot observe {' and '.join(lost)}: forward kinematics has rank {rank} but "
+            f"the drive can move in {d.mobility} directions (mobility {d.mobility}); wheels all at one point, "
+            f"or too few measured wheels")
+
+
+# ---------------------------------------------------------------------------------------------- can.options
+#: can.Bus keywords amrbridge sets itself (from the can section or the protocol), never through options.
+_RESERVED_OPTIONS = ("interface", "channel", "fd", "bitrate", "receive_own_messages", "can_filters")
+
+
+@functools.cache
+def interface_options(interface: str) -> frozenset[str] | None:
+    """The keyword arguments python-can's ``interface`` bus accepts: its constructor's named parameters,
+    BusABC's, and the bit-timing keys ``can.Bus`` turns into a ``timing`` object. None when the backend
+    cannot be imported here (a vendor driver that is missing): the bus itself refuses it when opened."""
+    import can
+    from can import typechecking
+    from can.interfaces import BACKENDS
+
+    module, cls_name = BACKENDS[interface]
+    try:
+        cls = getattr(importlib.import_module(module), cls_name)
+    except Exception:  # noqa: BLE001 (any failure of a third-party import means "cannot check here")
+        return None
+    names: set[str] = {"data_bitrate", "timing", *typechecking.BitTimingDict.__annotations__,
+                       *typechecking.BitTimingFdDict.__annotations__}
+    for fn in (cls.__init__, can.BusABC.__init__):
+        names |= {p.name for p in inspect.signature(fn).parameters.values()
+                  if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and p.name != "self"}
+    return frozenset(names - set(_RESERVED_OPTIONS))
+
+
+def check_can(section: CanSection) -> None:
+    """The interface is one python-can knows and every option is one it accepts. Raises Invalid (``can.…``)."""
+    from can.interfaces import VALID_INTERFACES
+
+    if section.interface not in VALID_INTERFACES:
+        near = difflib.get_close_matches(section.interface, VALID_INTERFACES, n=1)
+        hint = f"did you mean '{near[0]}'? " if near else ""
+        raise Invalid(f"unknown python-can interface '{section.interface}' ({hint}known: "
+                      f"{', '.join(sorted(VALID_INTERFACES))})", path="interface")
+    for key in section.options:
+        if key in _RESERVED_OPTIONS:
+            where = "the protocol" if key == "can_filters" else f"can.{key}"
+            raise Invalid(f"'{key}' is not an option: amrbridge sets it from {where}", path=f"options.{key}")
+    accepted = interface_options(section.interface)
+    if accepted is None:
+        return
+    for key in section.options:
+        if key not in accepted:
+            near = difflib.get_close_matches(key, accepted, n=1)
+            hint = f"did you mean '{near[0]}'? " if near else ""
+            raise Invalid(f"unknown option '{key}' for python-can's {section.interface} interface ({hint}"
+                          f"accepted: {', '.join(sorted(accepted))})", path=f"options.{key}")
+
+
+def check_sim(sim: SimSection, model: DriveModel) -> None:
+    for key in ("slip_wheel", "lock_wheel", "stuck_encoder"):
+        name = getattr(sim, key)
+        if name is not None and name not in model.wheel_names:
+            raise Invalid(f"no wheel {name!r} (wheels: {', '.join(model.wheel_names)})", path=key)
+
+
+# ---------------------------------------------------------------------------------------------- the whole
 @dataclass(frozen=True)
 class Config:
     """A whole robot, validated. ``protocol`` and ``zenoh`` are the CAN and middleware layers' own types."""
@@ -122,8 +406,8 @@ class Config:
     robot: RobotSection
     drive: DriveConfig
     can: CanSection
-    protocol: Any
-    zenoh: Any
+    protocol: ProtocolSpec
+    zenoh: ZenohSettings
     control: ControlSection
     sim: SimSection
     limits: Limits = field(default_factory=Limits)
@@ -135,239 +419,97 @@ class Config:
     def key_prefix(self) -> str:
         return self.zenoh.key_prefix or f"amr/{self.robot.name}"
 
-    def as_dict(self) -> dict[str, Any]:
-        """The effective configuration as plain data (for ``…/config`` and ``--print-config``)."""
-        d = {
-            "source": self.source,
-            "robot": {"name": self.robot.name},
-            "drive": {"type": self.drive.type.value, **self.drive.params,
-                      "odometry": {"integration": self.drive.odometry.integration.value},
-                      "wheels": [_wheel_dict(w) for w in self.drive.model.wheels]},
-            "can": _plain(self.can),
-            "protocol": _plain(self.protocol),
-            "zenoh": self.zenoh.as_dict() | {"key_prefix": self.key_prefix},
-            "control": _plain(self.control),
-            "limits": _plain(self.limits),
-            "safety": _plain(self.safety),
-            "sim": _plain(self.sim),
+    def as_dict(self, *, source: bool = True) -> dict[str, Any]:
+        """The effective configuration in the YAML's own shape, every default filled in (for ``…/config``).
+
+        Loading it again (``source=False``) gives the same configuration.
+        """
+        d: dict[str, Any] = {"source": self.source} if source else {}
+        d |= {
+            "robot": schema.to_data(self.robot),
+            "drive": schema.to_data(self.drive.section) if self.drive.section is not None
+            else {"type": self.drive.type.value, **self.drive.params},
+            "can": schema.to_data(self.can),
+            "protocol": {"profile": self.protocol.profile, "dbc": self.protocol.dbc,
+                         "wheels": {link.wheel: schema.to_data(link) for link in self.protocol.wheels}},
+            "zenoh": schema.to_data(self.zenoh) | {"key_prefix": self.key_prefix},
+            "control": schema.to_data(self.control),
+            "limits": schema.to_data(self.limits),
+            "safety": schema.to_data(self.safety),
+            "sim": schema.to_data(self.sim),
         }
         return d
 
 
-def _plain(obj: Any) -> Any:
-    import dataclasses
-    from enum import Enum
-
-    if dataclasses.is_dataclass(obj):
-        return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)
-                if not f.name.startswith("_")}
-    if isinstance(obj, Enum):
-        return obj.value
-    if isinstance(obj, Mapping):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (tuple, list, frozenset, set)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, Path):
-        return str(obj)
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
+SECTIONS = ("robot", "drive", "can", "protocol", "zenoh", "control", "limits", "safety", "sim")
 
 
-def _wheel_dict(w: Wheel) -> dict[str, Any]:
-    d = {"name": w.name, "type": w.type.value, "alpha": w.alpha, "l": w.l, "radius": w.radius, "beta": w.beta}
-    if w.type is WheelType.SWEDISH:
-        d["gamma"] = w.gamma
-    if w.type is WheelType.CASTOR:
-        d["offset"] = w.offset
-    d["measured"] = w.measured
-    return d
-
-
-# ---------------------------------------------------------------------------------------------- drive
-_DRIVE_KEYS = {"type", "odometry", "wheels", "steering_groups"}
-_WHEEL_KEYS = {"name", "type", "alpha", "l", "radius", "beta", "heading", "gamma", "offset", "measured", "skid"}
-
-
-def _parse_wheel(doc: YamlDoc, path: str, m: Any, base: Wheel | None) -> Wheel:
-    if not isinstance(m, dict):
-        raise doc.error(path, f"expected a mapping, got {m!r}")
-    unknown = sorted(set(m) - _WHEEL_KEYS)
-    if unknown:
-        raise doc.error(f"{path}.{unknown[0]}", f"unknown key '{unknown[0]}' "
-                                                f"(expected one of: {', '.join(sorted(_WHEEL_KEYS))})")
-    if "beta" in m and "heading" in m:
-        raise doc.error(f"{path}.heading", "give beta or heading, not both")
-    vals: dict[str, Any] = {}
-    if base is not None:
-        vals = {k: getattr(base, k) for k in ("name", "type", "alpha", "l", "radius", "beta", "gamma", "offset",
-                                               "measured", "skid")}
-    for key in ("alpha", "l", "radius", "beta", "heading", "gamma", "offset"):
-        if key in m:
-            vals[key] = schema.convert(m[key], float, doc, f"{path}.{key}")
-    for key in ("measured", "skid"):
-        if key in m:
-            vals[key] = schema.convert(m[key], bool, doc, f"{path}.{key}")
-    if "name" in m:
-        vals["name"] = schema.convert(m["name"], str, doc, f"{path}.name")
-    if "type" in m:
-        vals["type"] = schema.convert(m["type"], WheelType, doc, f"{path}.type")
-    for key in ("name", "type", "alpha", "l", "radius"):
-        if key not in vals:
-            raise doc.error(f"{path}.{key}", "required")
-    if "heading" in vals:
-        vals["beta"] = beta_from_heading(vals["alpha"], vals.pop("heading"))
-    if "measured" not in vals:
-        vals["measured"] = vals["type"] not in (WheelType.CASTOR, WheelType.SPHERICAL)
-    try:
-        return Wheel(**vals)
-    except ValueError as exc:
-        raise doc.error(path, str(exc)) from None
-
-
-def _parse_drive(doc: YamlDoc, m: Any) -> DriveConfig:
-    path = "drive"
-    if not isinstance(m, dict):
-        raise doc.error(path, "required: a mapping with at least 'type'")
-    if "type" not in m:
-        raise doc.error("drive.type", "required (" + " | ".join(t.value for t in DriveType) + ")")
-    kind = schema.convert(m["type"], DriveType, doc, "drive.type")
-    odometry = schema.build(OdometrySection, doc, "drive.odometry", m.get("odometry"))
-    params: dict[str, float] = {}
-    model: DriveModel | None = None
-    if kind is not DriveType.GENERIC:
-        preset = PRESETS[kind]
-        names = {p.name for p in preset.params}
-        unknown = sorted(set(m) - names - _DRIVE_KEYS)
-        if unknown:
-            raise doc.error(f"drive.{unknown[0]}", f"unknown key '{unknown[0]}' for a {kind.value} drive "
-                                                   f"(expected: {', '.join(sorted(names | _DRIVE_KEYS))})")
-        for p in preset.params:
-            sub = f"drive.{p.name}"
-            if p.name not in m:
-                if p.default is None:
-                    raise doc.error(sub, f"required for a {kind.value} drive ({p.unit}, {p.description})")
-                params[p.name] = p.default
-                continue
-            why = p.check(m[p.name])
-            if why:
-                raise doc.error(sub, why)
-            params[p.name] = m[p.name]
-        try:
-            model = preset.build(**params)
-        except ValueError as exc:
-            raise doc.error(path, str(exc)) from None
-    else:
-        unknown = sorted(set(m) - _DRIVE_KEYS)
-        if unknown:
-            raise doc.error(f"drive.{unknown[0]}", f"unknown key '{unknown[0]}' for a generic drive "
-                                                   f"(expected: {', '.join(sorted(_DRIVE_KEYS))})")
-        if not m.get("wheels"):
-            raise doc.error("drive.wheels", "required for a generic drive: a list of wheels")
-    wheels_m = m.get("wheels")
-    groups: tuple[SteeringGroup, ...] = model.groups if model is not None else ()
-    if wheels_m is not None:
-        if not isinstance(wheels_m, list):
-            raise doc.error("drive.wheels", f"expected a list, got {wheels_m!r}")
-        if model is None:
-            wheels = tuple(_parse_wheel(doc, f"drive.wheels[{i}]", w, None) for i, w in enumerate(wheels_m))
-        else:  # override a preset's geometry wheel by wheel, matched by name
-            by_name = {w.name: w for w in model.wheels}
-            over: dict[str, Wheel] = {}
-            for i, w in enumerate(wheels_m):
-                sub = f"drive.wheels[{i}]"
-                name = w.get("name") if isinstance(w, dict) else None
-                if name not in by_name:
-                    raise doc.error(f"{sub}.name", f"no wheel {name!r} in a {kind.value} drive "
-                                                   f"(wheels: {', '.join(by_name)})")
-                over[name] = _parse_wheel(doc, sub, w, by_name[name])
-            wheels = tuple(over.get(w.name, w) for w in model.wheels)
-    else:
-        wheels = model.wheels  # type: ignore[union-attr]
-    if "steering_groups" in m:
-        groups = _parse_groups(doc, m["steering_groups"])
-    try:
-        model = DriveModel(wheels=wheels, groups=groups, name=kind.value)
-    except ValueError as exc:
-        raise doc.error("drive.wheels" if wheels_m is not None else path, str(exc)) from None
-    return DriveConfig(type=kind, params=params, odometry=odometry, model=model)
-
-
-def _parse_groups(doc: YamlDoc, m: Any) -> tuple[SteeringGroup, ...]:
-    if not isinstance(m, list):
-        raise doc.error("drive.steering_groups", "expected a list of {coupling, wheels}")
-    out = []
-    for i, g in enumerate(m):
-        sub = f"drive.steering_groups[{i}]"
-        if not isinstance(g, dict) or set(g) != {"coupling", "wheels"}:
-            raise doc.error(sub, "expected {coupling: ackermann | parallel, wheels: [names]}")
-        coupling = schema.convert(g["coupling"], Coupling, doc, f"{sub}.coupling")
-        names = schema.convert(g["wheels"], tuple[str, ...], doc, f"{sub}.wheels")
-        out.append(SteeringGroup(coupling, names))
-    return tuple(out)
-
-
-# ---------------------------------------------------------------------------------------------- protocol, zenoh
-def _parse_protocol(doc: YamlDoc, m: Any, model: DriveModel) -> Any:
-    from amrbridge.can.mapping import protocol_spec_from_mapping
-
-    try:
-        return protocol_spec_from_mapping(m, model, base_dir=Path(doc.source).parent
-                                          if not doc.source.startswith("<") else None)
-    except ConfigError as exc:
-        if exc.path and exc.line is None:
-            raise doc.error(exc.path, exc.reason) from None
-        raise
-
-
-def _parse_zenoh(doc: YamlDoc, m: Any) -> Any:
+def section_classes() -> dict[str, type | None]:
+    """Section → its declaration (the drive's depends on drive.type: DRIVE_SECTIONS). Imports the zenoh
+    layer's declaration only when asked (importing this module loads no zenoh)."""
+    from amrbridge.can.mapping import ProtocolSection
     from amrbridge.transport.zenoh_config import ZenohSettings
 
-    base = Path(doc.source).parent if not doc.source.startswith("<") else None
+    return {"robot": RobotSection, "drive": None, "can": CanSection, "protocol": ProtocolSection,
+            "zenoh": ZenohSettings, "control": ControlSection, "limits": Limits, "safety": Safety,
+            "sim": SimSection}
+
+_T = TypeVar("_T")
+
+
+def _at(doc: YamlDoc, path: str, fn: Callable[[], _T]) -> _T:
+    """Run a check whose Invalid is relative to ``path``; place it in the file."""
     try:
-        return ZenohSettings.from_mapping(m, "zenoh", base_dir=base)
-    except ConfigError as exc:
-        if exc.path and exc.line is None:
-            raise doc.error(exc.path, exc.reason) from None
-        raise
-
-
-# ---------------------------------------------------------------------------------------------- entry points
-_SECTIONS = ("robot", "drive", "can", "protocol", "zenoh", "control", "limits", "safety", "sim")
+        return fn()
+    except Invalid as exc:
+        raise schema.anchor(exc, path, doc) from None
 
 
 def config_from_doc(doc: YamlDoc) -> Config:
-    """Validate a parsed YAML document into a Config."""
+    """Validate a parsed YAML document into a Config: every section, then what spans sections."""
+    from amrbridge.can.mapping import ProtocolSection, protocol_spec
+    from amrbridge.transport.zenoh_config import from_mapping as zenoh_from_mapping
+
     data = doc.data
-    unknown = sorted(set(map(str, data)) - set(_SECTIONS))
-    if unknown:
-        raise doc.error(unknown[0], f"unknown section '{unknown[0]}' (expected: {', '.join(_SECTIONS)})")
+    for key in data:
+        if str(key) not in SECTIONS:
+            near = difflib.get_close_matches(str(key), SECTIONS, n=1)
+            hint = f"did you mean '{near[0]}'? " if near else ""
+            raise doc.error(str(key), f"unknown section '{key}' ({hint}expected: {', '.join(SECTIONS)})")
     if "drive" not in data:
         raise doc.error("drive", "required")
-    robot = schema.build(RobotSection, doc, "robot", data.get("robot"))
-    drive = _parse_drive(doc, data["drive"])
-    sim = schema.build(SimSection, doc, "sim", data.get("sim"))
-    for key in ("slip_wheel", "lock_wheel", "stuck_encoder"):
-        name = getattr(sim, key)
-        if name is not None and name not in drive.model.wheel_names:
-            raise doc.error(f"sim.{key}", f"no wheel {name!r} (wheels: {', '.join(drive.model.wheel_names)})")
+    robot = schema.build(RobotSection, data.get("robot"), "robot", doc)
+    drive = _at(doc, "drive", lambda: drive_config(_drive_section(doc, data["drive"])))
+    can = schema.build(CanSection, data.get("can"), "can", doc)
+    _at(doc, "can", lambda: check_can(can))
+    section = schema.build(ProtocolSection, data.get("protocol"), "protocol", doc)
+    protocol = _at(doc, "protocol", lambda: protocol_spec(section, drive.model))
+    sim = schema.build(SimSection, data.get("sim"), "sim", doc)
+    _at(doc, "sim", lambda: check_sim(sim, drive.model))
     return Config(
         robot=robot,
         drive=drive,
-        can=schema.build(CanSection, doc, "can", data.get("can")),
-        protocol=_parse_protocol(doc, data.get("protocol"), drive.model),
-        zenoh=_parse_zenoh(doc, data.get("zenoh")),
-        control=schema.build(ControlSection, doc, "control", data.get("control")),
+        can=can,
+        protocol=protocol,
+        zenoh=zenoh_from_mapping(data.get("zenoh"), "zenoh", doc=doc),
+        control=schema.build(ControlSection, data.get("control"), "control", doc),
         sim=sim,
-        limits=schema.build(Limits, doc, "limits", nan_to_none(data.get("limits"))),
-        safety=schema.build(Safety, doc, "safety", nan_to_none(data.get("safety"))),
+        limits=schema.build(Limits, data.get("limits"), "limits", doc),
+        safety=schema.build(Safety, data.get("safety"), "safety", doc),
         source=doc.source,
         raw=data,
     )
 
 
-def load_config(path: str | Path | None = None) -> Config:
+#: A value set from the command line: (flag, YAML path, value text or value), e.g. ("--set", "sim.seed", "3").
+Override = tuple[str, str, Any]
+
+
+def load_config(path: str | Path | None = None, overrides: Sequence[Override] = ()) -> Config:
     """Load and validate a robot YAML file; ``None`` loads the embedded default.
+
+    ``overrides`` are applied to the document before validation, so a bad one is reported like a bad key
+    in the file, naming its flag: ``--set: control.status_rate: must be within [0.1, 100] Hz, got 1e-09``.
 
     Raises:
         ConfigError: unreadable file, invalid YAML, or any invalid value (message names file, line, path).
@@ -376,39 +518,111 @@ def load_config(path: str | Path | None = None) -> Config:
         doc = parse_yaml(DEFAULT_CONFIG.read_text(encoding="utf-8"), source="<embedded default>")
     else:
         doc = load_yaml(path)
+    for flag, key, value in overrides:
+        doc.override(flag, key, value)
     return config_from_doc(doc)
 
 
-def load_config_text(text: str, source: str = "<string>") -> Config:
+def load_config_text(text: str, source: str = "<string>", overrides: Sequence[Override] = ()) -> Config:
     """Validate a robot configuration given as YAML text (tests, ``…/config`` round trips)."""
-    return config_from_doc(parse_yaml(text, source=source))
+    doc = parse_yaml(text, source=source)
+    for flag, key, value in overrides:
+        doc.override(flag, key, value)
+    return config_from_doc(doc)
+
+
+# ---------------------------------------------------------------------------------------------- reference
+def reference_rows() -> dict[str, list[schema.Row]]:
+    """Every documented key, by section (``drive.<type>`` per drive type), from the declarations."""
+    out: dict[str, list[schema.Row]] = {}
+    for name, cls in section_classes().items():
+        if cls is None:
+            for kind, drive_cls in DRIVE_SECTIONS.items():
+                out[f"drive ({kind.value})"] = schema.describe(drive_cls, "drive.")
+        else:
+            out[name] = schema.describe(cls, f"{name}.")
+    return out
+
+
+_INTRO = """\
+# Configuration reference
+
+Generated from the parameter declarations (frozen dataclasses in `amrbridge/config.py`,
+`amrbridge/can/mapping.py`, `amrbridge/can/profiles.py`, `amrbridge/transport/zenoh_config.py`,
+`amrbridge/safety/config.py`, `amrbridge/safety/limits.py`; drive parameters from
+`amrbridge/kinematics/drives.py`) by `amrbridge.config.reference_markdown()`; `tests/test_docs.py` fails when
+this file drifts from them.
+
+How every key is read:
+
+- **Units** are SI; angles in radians, or in degrees with a suffix where the unit is rad or rad/s:
+  `max_angle: 35deg`, `alpha: -45deg`, `max_rate: 90deg/s` (converted when loaded).
+- **Numbers** as YAML 1.2 reads them: `1e9`, `1.0e9`, `.5` are numbers; `017` is 17.
+- **Off / no limit** is `null` or leaving the key out (where the default is `null`). NaN is refused
+  everywhere (ros2_controllers writes "off" as `.nan`: write `null` here), and so is infinity.
+- **Rules** are checked when the file is loaded; bounds keep out values no robot has (a 1e-300 m wheel,
+  a status every 30 years). Unknown keys, duplicate keys, YAML anchors/aliases/merge keys are errors.
+- **Errors** name the file, line and key (`robot.yaml:14: drive.wheels[2].gamma: …`), or the command-line
+  flag that set the value (`--set: control.status_rate: …`, `--slip-wheel: sim.slip_wheel: …`). Every
+  command that reads a config takes `--set PATH=VALUE` (repeatable; VALUE is YAML: `0.5`, `90deg`,
+  `[tcp/127.0.0.1:7447]`, `null`).
+- Checked across sections: the protocol maps exactly the drive's wheels; the wheel encoders observe every
+  motion the drive allows (not all wheels at one point, not a single wheel); `sim.*_wheel` name wheels;
+  `can.interface` is a python-can interface and `can.options` are keywords its bus class accepts.
+"""
+
+
+#: AxisLimits declares its units for any axis ("m/s or rad/s", "/s^2"); the reference names each axis's own.
+_AXIS_UNITS = {"limits.linear.": "m", "limits.angular.": "rad"}
+
+
+def _unit(r: schema.Row) -> str:
+    for prefix, base in _AXIS_UNITS.items():
+        if r.path.startswith(prefix):
+            return {"m/s or rad/s": f"{base}/s", "/s^2": f"{base}/s^2", "/s^3": f"{base}/s^3"}.get(r.unit, r.unit)
+    return r.unit
+
+
+def _table(rows: Sequence[schema.Row]) -> list[str]:
+    out = ["| key | type | default | unit | rule | meaning |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        cells = [f"`{r.path}`", r.type, r.default, _unit(r), r.rule, r.doc]
+        out.append("| " + " | ".join(c.replace("|", "\\|").replace("\\\\|", "\\|") for c in cells) + " |")
+    return out
 
 
 def reference_markdown() -> str:
-    """The parameter reference (docs/configuration.md), generated from the declarations above."""
-    from amrbridge.kinematics.drives import PRESETS
+    """The parameter reference (docs/configuration.md), generated from the declarations."""
+    from amrbridge.can.profiles import MESSAGE_KEYS
 
-    out = ["# Configuration reference", "",
-           "Generated from the parameter declarations (`amrbridge/config.py`, `amrbridge/safety/config.py`,",
-           "`amrbridge/kinematics/drives.py`); `tests/test_docs.py` fails when this file drifts from them.", "",
-           "## drive (per type)", "", "| type | parameters |", "|---|---|"]
-    for kind, preset in PRESETS.items():
-        params = ", ".join(f"`{p.name}` [{p.unit}]" + (f" = {p.default}" if p.default is not None else "")
-                           for p in preset.params)
-        out.append(f"| `{kind.value}` | {params} |")
-    out += ["| `generic` | `wheels`: list of `{name, type, alpha, l, radius, beta or heading, gamma, offset, "
-            "measured, skid}`, `steering_groups`: list of `{coupling: ackermann or parallel, wheels}` |", "",
-            "Every drive also takes `odometry.integration` (exact, rk2, euler) and may override a preset wheel's "
-            "geometry by name under `wheels`.", ""]
-    from amrbridge.safety.config import Limits, Safety
-
-    for name, cls in [("robot", RobotSection), ("can", CanSection), ("control", ControlSection),
-                      ("limits", Limits), ("safety", Safety), ("sim", SimSection)]:
-        out += [f"## {name}", "", "| key | default | unit | meaning |", "|---|---|---|---|"]
-        for path, default, unit, doc in schema.describe(cls, name + "."):
-            out.append(f"| `{path}` | {default} | {unit} | {doc.replace('|', '/')} |")
-        out.append("")
-    out += ["## protocol and zenoh", "",
-            "See the README: `protocol` maps every drive wheel to its CAN node (`amrbridge/can/mapping.py`), "
-            "`zenoh` sets the session (`amrbridge/transport/zenoh_config.py`).", ""]
+    rows = reference_rows()
+    out = [_INTRO]
+    out += ["## drive", "",
+            "`drive.type` picks the keys: a preset (the seed's drives) takes its geometry parameters and may "
+            "override single wheels by name under `wheels` (any key of a generic wheel); `generic` takes the "
+            "wheel list. Presets, their wheels and degrees: README, \"Drive types\".", ""]
+    for kind in DRIVE_SECTIONS:
+        out += [f"### drive.type: {kind.value}", ""]
+        section = rows[f"drive ({kind.value})"]
+        if kind is not DriveType.GENERIC:  # the override and group rows are the same for every preset
+            section = [r for r in section if not r.path.startswith(("drive.wheels[i].", "drive.steering_groups[i]."))]
+        out += _table([r for r in section if r.path != "drive.type"]) + [""]
+    out += ["Preset `drive.wheels[i]` entries take the keys of a generic wheel, every one optional but `name`;",
+            "`drive.steering_groups[i]` is `{coupling, wheels}` as for a generic drive.", ""]
+    for name in SECTIONS:
+        if name == "drive":
+            continue
+        out += [f"## {name}", ""] + _table(rows[name]) + [""]
+        if name == "can":
+            out += ["`can.options` keys: the named keyword parameters of the chosen interface's python-can bus "
+                    "class (e.g. socketcan: `local_loopback`, `ignore_rx_error_frames`; virtual: `rx_queue_size`, "
+                    "`preserve_timestamps`), python-can's bit-timing keys (`f_clock`, `brp`, `tseg1`, …) and "
+                    "`data_bitrate`. Keys amrbridge sets itself (`channel`, `fd`, `bitrate`, "
+                    "`receive_own_messages`, `can_filters`) are refused there. The check needs the backend "
+                    "importable; where it is not (a missing vendor driver), opening the bus reports it.", ""]
+        if name == "protocol":
+            out += ["`protocol.wheels.<name>.messages` keys (values are DBC names; a named profile fills them "
+                    "from the node id, keys given here override single ones; `custom` needs them all):", "",
+                    "| key | meaning |", "|---|---|"]
+            out += [f"| `{k}` | {v.replace('|', '/')} |" for k, v in MESSAGE_KEYS.items()] + [""]
     return "\n".join(out)

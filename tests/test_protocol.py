@@ -666,27 +666,3 @@ def test_wheel_link_validation(kwargs, path):
     with pytest.raises(ConfigError) as e:
         WheelLink("w", **kwargs)
     assert e.value.path == path
-
-
-@pytest.mark.parametrize("data,path", [
-    ({"profile": "canopen", "wheels": [{"wheel": "a", "node_id": 1}]}, "protocol.profile"),
-    ({"profile": "amr_drive", "wheels": [{"wheel": "a", "node_id": 9}]}, "protocol.wheels[0].node_id"),
-    ({"profile": "amr_drive", "wheels": [{"wheel": "a"}]}, "protocol.wheels[0].node_id"),
-    ({"profile": "amr_drive", "wheels": [{"wheel": "a", "node_id": 1}, {"wheel": "b", "node_id": 1}]},
-     "protocol.wheels[1].node_id"),
-    ({"profile": "vesc", "wheels": [{"wheel": "a", "node_id": 1, "gear_ratio": -1}]},
-     "protocol.wheels[0].gear_ratio"),
-    ({"profile": "vesc", "wheels": [{"wheel": "a", "node_id": 1, "gears": 2}]}, "protocol.wheels[0].gears"),
-    ({"profile": "custom", "wheels": [{"wheel": "a"}]}, "protocol.dbc"),
-    ({"profile": "amr_drive", "wheels": []}, "protocol.wheels"),
-])
-def test_spec_from_mapping_paths(data, path):
-    with pytest.raises(ConfigError) as e:
-        ProtocolSpec.from_mapping(data)
-    assert e.value.path == path
-
-
-def test_spec_from_mapping_ok():
-    spec = ProtocolSpec.from_mapping({"profile": "odrive", "wheels": [{"wheel": "a", "node_id": 3}]})
-    assert spec.wheels[0].node_id == 3 and spec.dbc is None
-    assert compile_protocol(spec).rx_ids[0].arbitration_id == 3 << 5 | 0x09

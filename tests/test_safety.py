@@ -61,9 +61,9 @@ def test_limited_values_respect_every_limit(v, v0, v1):
         assert abs(out - v0) <= 3.0 * DT + 1e-12
 
 
-def test_limits_yaml_uses_ros_names_and_nan_means_off():
+def test_limits_yaml_uses_ros_names_and_null_means_off():
     base = "drive: {type: differential, wheel_radius: 0.1, wheel_separation: 0.5}\n"
-    cfg = load_config_text(base + "limits: {linear: {x: {max_velocity: 1.0, max_jerk: .nan}}, "
+    cfg = load_config_text(base + "limits: {linear: {x: {max_velocity: 1.0, max_jerk: null}}, "
                                   "angular: {z: {max_acceleration: 3.0}}}\n")
     assert cfg.limits.linear.x.max_velocity == 1.0 and cfg.limits.linear.x.max_jerk is None
     assert cfg.limits.angular.z.max_acceleration == 3.0

@@ -429,10 +429,10 @@ def test_cli_runs_for_a_duration_and_prints_the_truth(capsys):
 
 
 @pytest.mark.parametrize(("flags", "text"), [
-    (["--lock-wheel", "nope"], "--lock-wheel: no wheel 'nope'"),
-    (["--drop-rate", "2"], "--drop-rate: must be within [0, 1]"),
-    (["--latency", "nan"], "not a finite number"),
-    (["--counter-start", "0x1ffffffff"], "sim.counter_start"),
+    (["--lock-wheel", "nope"], "--lock-wheel: sim.lock_wheel: no wheel 'nope'"),
+    (["--drop-rate", "2"], "--drop-rate: sim.drop_rate: must be within [0, 1]"),
+    (["--latency", "nan"], "--latency: sim.latency: expected a number [s], got 'nan'"),
+    (["--counter-start", "0x1ffffffff"], "--counter-start: sim.counter_start: "),
 ])
 def test_cli_refuses_bad_flags_with_one_line(capsys, flags, text):
     rc = cli_main(["sim", "--config", str(CONFIG / "differential.yaml"), "--channel", channel(), *flags])

@@ -1,4 +1,4 @@
-"""The robot YAML's ``protocol:`` section → :class:`~amrbridge.can.protocol.ProtocolSpec`.
+"""The robot YAML's ``protocol:`` section → :class:`~amrbridge.can.profiles.ProtocolSpec`.
 
 ::
 
@@ -8,107 +8,82 @@
       wheels:                     # every drive wheel, by name (default: node ids 1..n in wheel order)
         left:  {node_id: 1, gear_ratio: 1.0, invert: false, ticks_per_rev: 4096}
         right: {node_id: 2, invert: true}
+
+The keys are declared once, in :class:`ProtocolSection` and :class:`~amrbridge.can.profiles.WheelLink`;
+:func:`protocol_spec` adds what depends on the drive (its wheel order, which wheels steer, default node ids).
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
 
-from amrbridge.can.protocol import ProtocolSpec, WheelLink
-from amrbridge.errors import ConfigError
+from amrbridge.can.profiles import PROFILES as _PROFILES
+from amrbridge.can.profiles import ProtocolSpec, WheelLink
 from amrbridge.kinematics.model import DriveModel
 from amrbridge.kinematics.wheels import WheelType
+from amrbridge.schema import Checked, Invalid, one_of, spec
 
-PROFILES = ("amr_drive", "odrive", "vesc", "custom")
-_KEYS = {"profile", "dbc", "wheels"}
-_LINK_KEYS = {"node_id": int, "gear_ratio": float, "invert": bool, "steering": bool, "ticks_per_rev": int,
-              "pole_pairs": int, "messages": dict}
-#: Encoder resolution assumed when the mapping gives none (ticks per motor revolution; × gear ratio per wheel rev).
+PROFILES = tuple(_PROFILES)
+#: Encoder resolution assumed for amr_drive when the mapping gives none (ticks per motor revolution).
 DEFAULT_TICKS_PER_REV = 4096
 
 
-def _check(value: Any, kind: type, path: str) -> Any:
-    ok = isinstance(value, kind) and not (kind is not bool and isinstance(value, bool))
-    if kind is float and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
-    if not ok:
-        raise ConfigError(f"expected {kind.__name__}, got {value!r}", path=path)
-    return value
+@dataclass(frozen=True)
+class ProtocolSection(Checked):
+    """``protocol:`` — which DBC profile the drives speak and how each wheel maps onto it."""
+
+    profile: str = spec("amr_drive", rule=one_of(*PROFILES),
+                        doc="DBC profile: amr_drive (the reference protocol), odrive (CANSimple), vesc, or custom")
+    dbc: Path | None = spec(None, doc="DBC file; required for custom, else the profile's own; relative to "
+                                      "the YAML file")
+    wheels: Mapping[str, WheelLink] | None = spec(
+        None, doc="every drive wheel by name → its link; null = node ids 1..n (ODrive 0..n−1) in wheel order")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.profile == "custom" and self.dbc is None:
+            raise Invalid("required for profile custom", path="dbc")
+        if self.profile == "custom" and self.wheels is None:
+            raise Invalid("required for profile custom: message and signal names per wheel", path="wheels")
 
 
-def protocol_spec_from_mapping(m: Mapping[str, Any] | None, model: DriveModel, *,
-                               base_dir: Path | None = None) -> ProtocolSpec:
-    """Validate the ``protocol:`` mapping against the drive's wheels. Raises ConfigError with the path."""
-    m = {} if m is None else m
-    if not isinstance(m, Mapping):
-        raise ConfigError(f"expected a mapping, got {m!r}", path="protocol")
-    for key in m:
-        if key not in _KEYS:
-            raise ConfigError(f"unknown key '{key}' (expected one of: {', '.join(sorted(_KEYS))})",
-                              path=f"protocol.{key}")
-    profile = m.get("profile", "amr_drive")
-    if profile not in PROFILES:
-        raise ConfigError(f"expected one of {' | '.join(PROFILES)}, got {profile!r}", path="protocol.profile")
-    dbc = m.get("dbc")
-    if dbc is not None:
-        dbc = str(_check(dbc, str, "protocol.dbc"))
-        if base_dir is not None and not Path(dbc).is_absolute():
-            dbc = str(base_dir / dbc)
-    elif profile == "custom":
-        raise ConfigError("required for profile custom", path="protocol.dbc")
+_INDEX = re.compile(r"^wheels\[(\d+)\]")
+
+
+def protocol_spec(section: ProtocolSection, model: DriveModel) -> ProtocolSpec:
+    """The protocol of this drive. Raises Invalid with a path relative to ``protocol`` (``wheels.left.node_id``)."""
     steerable = {w.name for w in model.wheels if w.type is WheelType.STEERABLE}
-    wheels_m = m.get("wheels")
-    if wheels_m is None:
-        if profile == "custom":
-            raise ConfigError("required for profile custom: message and signal names per wheel",
-                              path="protocol.wheels")
-        wheels_m = {w.name: {"node_id": i + (0 if profile == "odrive" else 1)}
-                    for i, w in enumerate(model.wheels)}
-    if not isinstance(wheels_m, Mapping):
-        raise ConfigError("expected a mapping of wheel name → link", path="protocol.wheels")
-    names = set(model.wheel_names)
-    for name in wheels_m:
-        if name not in names:
-            raise ConfigError(f"no wheel '{name}' in the drive (wheels: {', '.join(model.wheel_names)})",
-                              path=f"protocol.wheels.{name}")
-    missing = [n for n in model.wheel_names if n not in wheels_m]
+    links = section.wheels
+    if links is None:
+        first = 0 if section.profile == "odrive" else 1
+        links = {w.name: WheelLink(w.name, node_id=i + first) for i, w in enumerate(model.wheels)}
+    for name in links:
+        if name not in model.wheel_names:
+            raise Invalid(f"no wheel '{name}' in the drive (wheels: {', '.join(model.wheel_names)})",
+                          path=f"wheels.{name}")
+    missing = [n for n in model.wheel_names if n not in links]
     if missing:
-        raise ConfigError(f"every drive wheel needs a CAN mapping; missing: {', '.join(missing)}",
-                          path="protocol.wheels")
-    links = []
-    node_ids: dict[int, str] = {}
+        raise Invalid(f"every drive wheel needs a CAN mapping; missing: {', '.join(missing)}", path="wheels")
+    ordered = []
     for name in model.wheel_names:  # the drive's wheel order is the protocol's wheel index
-        path = f"protocol.wheels.{name}"
-        lm = wheels_m[name] or {}
-        if not isinstance(lm, Mapping):
-            raise ConfigError(f"expected a mapping, got {lm!r}", path=path)
-        kw: dict[str, Any] = {}
-        for key, value in lm.items():
-            if key not in _LINK_KEYS:
-                raise ConfigError(f"unknown key '{key}' (expected one of: {', '.join(sorted(_LINK_KEYS))})",
-                                  path=f"{path}.{key}")
-            kw[key] = _check(value, _LINK_KEYS[key], f"{path}.{key}")
-        if profile != "custom" and "node_id" not in kw:
-            raise ConfigError(f"required for profile {profile}", path=f"{path}.node_id")
-        if "node_id" in kw:
-            if kw["node_id"] in node_ids:
-                raise ConfigError(f"node id {kw['node_id']} is already used by wheel '{node_ids[kw['node_id']]}'",
-                                  path=f"{path}.node_id")
-            node_ids[kw["node_id"]] = name
-        if "gear_ratio" in kw and kw["gear_ratio"] <= 0:
-            raise ConfigError(f"must be > 0, got {kw['gear_ratio']}", path=f"{path}.gear_ratio")
-        kw.setdefault("steering", name in steerable)
-        if kw["steering"] and name not in steerable:
-            raise ConfigError(f"wheel '{name}' is not steerable in the drive", path=f"{path}.steering")
-        if profile == "amr_drive":
-            kw.setdefault("ticks_per_rev", DEFAULT_TICKS_PER_REV)
-        try:
-            links.append(WheelLink(wheel=name, **kw))
-        except (TypeError, ValueError) as exc:
-            raise ConfigError(str(exc), path=path) from None
+        link = links[name]
+        if section.profile != "custom" and link.node_id is None:
+            raise Invalid(f"required for profile {section.profile}", path=f"wheels.{name}.node_id")
+        if link.steering and name not in steerable:
+            raise Invalid(f"wheel '{name}' is not steerable in the drive", path=f"wheels.{name}.steering")
+        changes: dict[str, object] = {}
+        if link.steering is None:
+            changes["steering"] = name in steerable
+        if section.profile == "amr_drive" and link.ticks_per_rev is None:
+            changes["ticks_per_rev"] = DEFAULT_TICKS_PER_REV
+        ordered.append(replace(link, **changes) if changes else link)
     try:
-        return ProtocolSpec(profile=profile, dbc=dbc, wheels=tuple(links))
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(str(exc), path="protocol") from None
+        return ProtocolSpec(profile=section.profile, dbc=None if section.dbc is None else str(section.dbc),
+                            wheels=tuple(ordered))
+    except Invalid as exc:  # ProtocolSpec names wheels by index; the YAML by name
+        m = _INDEX.match(exc.path or "")
+        path = exc.path if m is None else f"wheels.{model.wheel_names[int(m.group(1))]}{exc.path[m.end():]}"
+        raise Invalid(exc.reason, path=path) from None

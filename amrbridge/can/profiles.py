@@ -27,12 +27,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, replace
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any
 
-from amrbridge.errors import ConfigError
+from amrbridge.schema import NAME, Checked, Invalid, Rule, above, between, spec
 
 __all__ = [
     "ANGLE_UNITS",
@@ -129,71 +128,47 @@ TICK_UNITS = frozenset({"ticks", "tick", "counts", "cnt"})
 ERPM_UNITS = frozenset({"ERPM", "erpm"})  # electrical rpm = motor rpm * pole_pairs
 
 
-def _fail(path: str, message: str) -> ConfigError:
-    return ConfigError(message, path=path)
+def _fail(path: str, message: str) -> Invalid:
+    return Invalid(message, path=path)
 
 
-def _is_number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool)
+def _dbc_names(messages: Mapping[str, str]) -> bool | tuple[str, str]:
+    for key, value in messages.items():
+        if key not in MESSAGE_KEYS:
+            return key, f"unknown key '{key}' (expected one of: {', '.join(MESSAGE_KEYS)})"
+        if not value:
+            return key, "expected a DBC name, got ''"
+    return True
 
 
 @dataclass(frozen=True)
-class WheelLink:
-    """One drive wheel's CAN mapping.
+class WheelLink(Checked):
+    """One drive wheel's CAN mapping (``protocol.wheels.<wheel>`` in the robot YAML).
 
-    - ``wheel``: wheel name from the drive config.
-    - ``node_id``: drive node / ODrive node / VESC controller id for the named profiles.
-    - ``gear_ratio``: motor revolutions per wheel revolution (> 0).
-    - ``steering``: the wheel has steering feedback and a steering setpoint.
-    - ``invert``: motor mounted mirrored; negates wheel speed and position (not steering).
-    - ``pole_pairs``: VESC only, ERPM = motor rpm * pole_pairs.
-    - ``ticks_per_rev``: encoder counts per MOTOR revolution, required when the position signal is a
-      tick counter (amr_drive; VESC defaults to its tachometer's 6 * pole_pairs).
-    - ``messages``: DBC names per key (see the module docstring); overrides the profile's defaults.
-
-    Raises ConfigError with ``path`` relative to the wheel (e.g. ``gear_ratio``).
+    Raises Invalid (a ConfigError) with ``path`` relative to the wheel (e.g. ``gear_ratio``).
     """
 
-    wheel: str
-    node_id: int | None = None
-    gear_ratio: float = 1.0
-    steering: bool = False
-    invert: bool = False
-    pole_pairs: int = 7
-    ticks_per_rev: int | None = None
-    messages: Mapping[str, str] | None = field(default=None, hash=False)
+    wheel: str = spec(key=True, rule=NAME, doc="wheel name from the drive (the mapping key)")
+    node_id: int | None = spec(None, rule=between(0, 0x1FFFFFFF),
+                               doc="drive node (amr_drive 1..8), ODrive node (0..63) or VESC controller id "
+                                   "(0..255); null with profile custom")
+    gear_ratio: float = spec(1.0, rule=above(0, 1000), doc="motor revolutions per wheel revolution")
+    steering: bool | None = spec(None, doc="the wheel has steering feedback and a steering setpoint; null = "
+                                            "true for the drive's steerable wheels")
+    invert: bool = spec(False, doc="motor mounted mirrored: negates wheel speed and position (not steering)")
+    pole_pairs: int = spec(7, rule=between(1, 100), doc="VESC only: ERPM = motor rpm × pole_pairs")
+    ticks_per_rev: int | None = spec(None, rule=between(1, 1 << 31),
+                                     doc="encoder counts per MOTOR revolution, for a tick-counter position "
+                                         "signal (amr_drive default 4096; VESC: its tachometer's 6 × pole_pairs)")
+    messages: Mapping[str, str] | None = spec(None, hash=False, rule=Rule("DBC names by key (table below)",
+                                                                          _dbc_names),
+                                              doc="DBC message / signal / value names by key (table below); "
+                                                  "overrides single keys of the profile's mapping")
 
     def __post_init__(self) -> None:
-        if not isinstance(self.wheel, str) or not self.wheel:
-            raise _fail("wheel", f"expected a non-empty wheel name, got {self.wheel!r}")
-        if self.node_id is not None and (not isinstance(self.node_id, int) or isinstance(self.node_id, bool)
-                                         or not 0 <= self.node_id <= 0x1FFFFFFF):
-            raise _fail("node_id", f"expected a non-negative integer node id, got {self.node_id!r}")
-        if not _is_number(self.gear_ratio) or not math.isfinite(self.gear_ratio) or self.gear_ratio <= 0:
-            raise _fail("gear_ratio", f"expected a finite number > 0, got {self.gear_ratio!r}")
-        for name in ("steering", "invert"):
-            if not isinstance(getattr(self, name), bool):
-                raise _fail(name, f"expected true or false, got {getattr(self, name)!r}")
-        if not isinstance(self.pole_pairs, int) or isinstance(self.pole_pairs, bool) or self.pole_pairs < 1:
-            raise _fail("pole_pairs", f"expected an integer >= 1, got {self.pole_pairs!r}")
-        if self.ticks_per_rev is not None and (not isinstance(self.ticks_per_rev, int)
-                                               or isinstance(self.ticks_per_rev, bool)
-                                               or self.ticks_per_rev < 1):
-            raise _fail("ticks_per_rev", f"expected an integer >= 1, got {self.ticks_per_rev!r}")
+        super().__post_init__()
         if self.messages is not None:
-            if not isinstance(self.messages, Mapping):
-                raise _fail("messages", f"expected a mapping of key -> DBC name, got {self.messages!r}")
-            for key, value in self.messages.items():
-                if key not in MESSAGE_KEYS:
-                    raise _fail(f"messages.{key}", f"unknown key; expected one of {', '.join(MESSAGE_KEYS)}")
-                if not isinstance(value, str) or not value:
-                    raise _fail(f"messages.{key}", f"expected a DBC name, got {value!r}")
             object.__setattr__(self, "messages", MappingProxyType(dict(self.messages)))
-
-    @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, path: str) -> WheelLink:
-        """Build from a YAML mapping; errors carry the full path (``path`` + field)."""
-        return _build(cls, data, path)
 
 
 @dataclass(frozen=True)
@@ -279,7 +254,7 @@ def dbc_path(spec: ProtocolSpec) -> Path:
 class ProtocolSpec:
     """The robot's CAN protocol: a profile, its DBC (required for "custom") and one link per wheel.
 
-    Raises ConfigError with ``path`` relative to the protocol section (e.g. ``wheels[1].node_id``)."""
+    Raises Invalid (a ConfigError) with ``path`` relative to the protocol section (``wheels[1].node_id``)."""
 
     profile: str
     dbc: str | None
@@ -296,6 +271,10 @@ class ProtocolSpec:
             object.__setattr__(self, "wheels", tuple(self.wheels))
         if not isinstance(self.wheels, tuple) or not self.wheels:
             raise _fail("wheels", "expected a non-empty list of wheel links")
+        if any(isinstance(link, WheelLink) and link.steering is None for link in self.wheels):
+            object.__setattr__(self, "wheels", tuple(  # built in code without a drive: no steering unless told
+                replace(link, steering=False) if isinstance(link, WheelLink) and link.steering is None else link
+                for link in self.wheels))
         profile = PROFILES[self.profile]
         names: dict[str, int] = {}
         nodes: dict[int, int] = {}
@@ -317,8 +296,9 @@ class ProtocolSpec:
                 raise _fail(f"wheels[{i}].node_id", f"node id {link.node_id} not in profile "
                                                      f"{self.profile!r} ({ids.start}..{ids.stop - 1})")
             if link.node_id in nodes:
-                raise _fail(f"wheels[{i}].node_id",
-                            f"node id {link.node_id} already used by wheels[{nodes[link.node_id]}]")
+                j = nodes[link.node_id]
+                raise _fail(f"wheels[{i}].node_id", f"node id {link.node_id} is already used by wheel "
+                                                     f"'{self.wheels[j].wheel}' (wheels[{j}])")
             nodes[link.node_id] = i
 
     def wheel_messages(self, index: int) -> dict[str, str]:
@@ -334,29 +314,3 @@ class ProtocolSpec:
     def ticks_per_rev(self, index: int) -> int | None:
         """Encoder counts per motor revolution of wheel ``index`` (mapping, or the profile's default)."""
         return PROFILES[self.profile].ticks_per_rev(self.wheels[index])
-
-    @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, path: str = "protocol") -> ProtocolSpec:
-        """Build from a YAML mapping (``wheels`` as a list of mappings); errors carry full paths."""
-        if not isinstance(data, Mapping):
-            raise _fail(path, f"expected a mapping, got {type(data).__name__}")
-        wheels = data.get("wheels")
-        if not isinstance(wheels, list | tuple):
-            raise _fail(f"{path}.wheels", "expected a list of wheel links")
-        links = tuple(WheelLink.from_mapping(w, path=f"{path}.wheels[{i}]") for i, w in enumerate(wheels))
-        return _build(cls, {**data, "wheels": links}, path, defaults={"dbc": None})
-
-
-def _build(cls: type, data: Mapping[str, Any], path: str, defaults: Mapping[str, Any] | None = None):
-    if not isinstance(data, Mapping):
-        raise _fail(path, f"expected a mapping, got {type(data).__name__}")
-    known = {f.name for f in fields(cls)}
-    for key in data:
-        if key not in known:
-            raise _fail(f"{path}.{key}", f"unknown key; expected one of {', '.join(sorted(known))}")
-    try:
-        return cls(**{**(defaults or {}), **data})
-    except ConfigError as e:
-        raise ConfigError(e.reason, path=f"{path}.{e.path}" if e.path else path) from None
-    except TypeError as e:  # a required field is missing
-        raise _fail(path, str(e).split(".", 1)[-1].strip()) from None

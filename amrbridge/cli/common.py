@@ -6,18 +6,36 @@ import argparse
 import json
 import math
 import sys
+from collections.abc import Sequence
 from typing import Any
 
-from amrbridge.config import Config, load_config
+from amrbridge.config import Config, Override, load_config
+from amrbridge.errors import ConfigError
 
 
 def add_config_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", "-c", metavar="FILE", default=None,
                    help="robot YAML (default: the embedded differential-drive robot)")
+    p.add_argument("--set", metavar="PATH=VALUE", action="append", default=[], dest="set_values",
+                   help="override one config key, e.g. --set limits.linear.x.max_velocity=0.5 (VALUE is YAML: "
+                        "0.5, 90deg, null, [a, b]); repeatable; checked like the file")
 
 
-def config_of(args: argparse.Namespace) -> Config:
-    return load_config(args.config)
+def set_overrides(values: Sequence[str]) -> list[Override]:
+    """``--set PATH=VALUE`` arguments as loader overrides (the value is parsed as YAML by the loader)."""
+    out: list[Override] = []
+    for item in values:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"expected PATH=VALUE, e.g. control.status_rate=5, got {item!r}", source="--set")
+        out.append(("--set", key.strip(), value))
+    return out
+
+
+def config_of(args: argparse.Namespace, overrides: Sequence[Override] = ()) -> Config:
+    """The robot config of a command: ``--config`` (or the embedded default), ``--set`` values, then the
+    command's own flags that stand for config keys (``overrides``), all through the one loader."""
+    return load_config(args.config, [*set_overrides(getattr(args, "set_values", ())), *overrides])
 
 
 def finite_float(text: str) -> float:

@@ -8,7 +8,7 @@ import logging
 import signal
 import sys
 
-from amrbridge.cli.common import add_config_argument
+from amrbridge.cli.common import add_config_argument, config_of
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -20,10 +20,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 async def serve(args: argparse.Namespace) -> int:
-    from amrbridge.config import load_config
     from amrbridge.service import Bridge
 
-    cfg = load_config(args.config)
+    cfg = config_of(args)
     simulate = args.sim or args.config is None
 
     def line(text: str) -> None:

@@ -1,7 +1,7 @@
 """``amrbridge sim``: the drive firmware simulator on the robot's CAN bus, until SIGINT / SIGTERM or ``--duration``.
 
 One status line per second on stderr; ``--print-truth`` prints the final ground-truth pose as JSON on stdout.
-Fault flags override the config's ``sim:`` values.
+Fault flags override the config's ``sim:`` values through the config loader (same checks, errors name the flag).
 """
 
 from __future__ import annotations
@@ -9,73 +9,70 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import dataclasses
 import math
 import signal
 import sys
 import time
 from typing import TYPE_CHECKING
 
-from amrbridge.cli.common import add_config_argument, config_of, finite_float, positive_float, print_json
+from amrbridge.cli.common import add_config_argument, config_of, positive_float, print_json
+from amrbridge.errors import ConfigError
 
 if TYPE_CHECKING:
-    from amrbridge.config import Config, SimSection
+    from amrbridge.config import Config
     from amrbridge.sim.firmware import Firmware
 
 
-def _int(text: str) -> int:
-    try:
-        return int(text, 0)  # 0x7FFFFFF0 reads better near a wrap than 2147483632
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+#: flag → the config key it sets; its value goes through the config loader like the file's (YAML, then the
+#: key's type and rule), so ``--slip-scale -1`` says ``--slip-scale: sim.slip_scale: must be within [0, 10]``.
+FLAGS = {
+    "--channel": ("can.channel", "CAN channel instead of the config's can.channel"),
+    "--slip-wheel": ("sim.slip_wheel", "fault: this wheel slips"),
+    "--slip-scale": ("sim.slip_scale", "ground / own speed of the slipping wheel"),
+    "--lock-wheel": ("sim.lock_wheel", "fault: this wheel is locked (skids, encoder reads 0)"),
+    "--drop-rate": ("sim.drop_rate", "fault: drop each feedback frame with this probability"),
+    "--stuck-encoder": ("sim.stuck_encoder", "fault: this wheel's encoder stops counting"),
+    "--counter-start": ("sim.counter_start", "fault: encoder counters start at this raw value (0x… allowed)"),
+    "--latency": ("sim.latency", "fault: feedback frames this many seconds late"),
+    "--seed": ("sim.seed", "random seed of the fault injection"),
+    "--watchdog": ("sim.watchdog", "setpoint timeout [s] (default: amr_drive 5 setpoint cycles, others 0.1 s)"),
+}
+
+
+def _dest(flag: str) -> str:
+    return "sim_" + flag.lstrip("-").replace("-", "_")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_argument(p)
-    p.add_argument("--channel", default=None, help="CAN channel instead of the config's can.channel")
-    p.add_argument("--slip-wheel", metavar="NAME", help="fault: this wheel slips")
-    p.add_argument("--slip-scale", type=finite_float, metavar="S", help="ground / own speed of the slipping wheel")
-    p.add_argument("--lock-wheel", metavar="NAME", help="fault: this wheel is locked (skids, encoder reads 0)")
-    p.add_argument("--drop-rate", type=finite_float, metavar="P", help="fault: drop each feedback frame with P")
-    p.add_argument("--stuck-encoder", metavar="NAME", help="fault: this wheel's encoder stops counting")
-    p.add_argument("--counter-start", type=_int, metavar="N", help="fault: encoder counters start at raw N")
-    p.add_argument("--latency", type=finite_float, metavar="S", help="fault: feedback frames S seconds late")
-    p.add_argument("--heartbeat-loss", action="store_true", default=None, help="fault: no drive heartbeats")
-    p.add_argument("--seed", type=_int, help="random seed of the fault injection")
-    p.add_argument("--watchdog", type=positive_float, metavar="S",
-                   help="setpoint timeout [s] (default: amr_drive 5 setpoint cycles, others 0.1 s)")
+    for flag, (key, help_text) in FLAGS.items():
+        p.add_argument(flag, dest=_dest(flag), metavar=key.rpartition(".")[2].upper(), help=f"{help_text} ({key})")
+    p.add_argument("--heartbeat-loss", dest=_dest("--heartbeat-loss"), action="store_true", default=None,
+                   help="fault: no drive heartbeats (sim.heartbeat_loss)")
     p.add_argument("--duration", type=positive_float, metavar="S", help="stop after S seconds")
     p.add_argument("--print-truth", action="store_true", help="print the final ground-truth pose as JSON")
 
 
+def overrides(args: argparse.Namespace) -> list[tuple[str, str, object]]:
+    """The flags given, as config overrides (flag, key, value)."""
+    flags = {**{f: key for f, (key, _) in FLAGS.items()}, "--heartbeat-loss": "sim.heartbeat_loss"}
+    return [(flag, key, getattr(args, _dest(flag))) for flag, key in flags.items()
+            if getattr(args, _dest(flag)) is not None]
+
+
 def main(args: argparse.Namespace) -> int:
-    from amrbridge.cli import UsageError
-
-    cfg = config_of(args)
-    names = cfg.drive.model.wheel_names
-    overrides = {}
-    for key in ("slip_wheel", "lock_wheel", "stuck_encoder"):
-        name = getattr(args, key)
-        if name is not None:
-            if name not in names:
-                raise UsageError(f"--{key.replace('_', '-')}: no wheel {name!r} (wheels: {', '.join(names)})")
-            overrides[key] = name
-    checks = {"slip_scale": (lambda v: v >= 0, "must be >= 0"), "drop_rate": (lambda v: 0 <= v <= 1, "must be "
-              "within [0, 1]"), "latency": (lambda v: v >= 0, "must be >= 0 s")}
-    for key, (ok, rule) in checks.items():
-        value = getattr(args, key)
-        if value is not None:
-            if not ok(value):
-                raise UsageError(f"--{key.replace('_', '-')}: {rule}, got {value}")
-            overrides[key] = value
-    for key in ("counter_start", "heartbeat_loss", "seed"):
-        if getattr(args, key) is not None:
-            overrides[key] = getattr(args, key)
-    sim = dataclasses.replace(cfg.sim, **overrides)
-    return asyncio.run(_serve(cfg, sim, args))
+    given = overrides(args)
+    cfg = config_of(args, given)
+    try:
+        return asyncio.run(_serve(cfg, args))
+    except ConfigError as exc:  # a rule the simulator checks against the protocol (counter_start's range)
+        flag = next((f for f, key, _ in given if key == exc.path), None)
+        if flag is None or exc.source is not None:
+            raise
+        raise ConfigError(exc.reason, path=exc.path, source=flag) from None
 
 
-async def _serve(cfg: Config, sim: SimSection, args: argparse.Namespace) -> int:
+async def _serve(cfg: Config, args: argparse.Namespace) -> int:
     from amrbridge.sim.firmware import Firmware
 
     loop = asyncio.get_running_loop()
@@ -83,11 +80,10 @@ async def _serve(cfg: Config, sim: SimSection, args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):  # not the main thread
             loop.add_signal_handler(sig, stop.set)
-    fw = Firmware(cfg, channel=args.channel, sim=sim, watchdog=args.watchdog)
+    fw = Firmware(cfg)
     try:
         async with fw:
-            channel = args.channel or cfg.can.channel
-            print(f"sim: {fw.protocol.profile} drives of {cfg.robot.name} on {cfg.can.interface}:{channel}, "
+            print(f"sim: {fw.protocol.profile} drives of {cfg.robot.name} on {cfg.can.interface}:{cfg.can.channel}, "
                   f"feedback every {fw.feedback_period * 1000:.0f} ms", file=sys.stderr)
             deadline = math.inf if args.duration is None else time.monotonic() + args.duration
             waiter = asyncio.ensure_future(stop.wait())

@@ -5,10 +5,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import Enum
-from typing import Any
 
 from amrbridge.safety.limits import AxisLimits
-from amrbridge.schema import spec
+from amrbridge.schema import Invalid, angle, spec
 
 
 class Action(Enum):
@@ -35,11 +34,18 @@ class AngularLimits:
 
 @dataclass(frozen=True)
 class SteeringLimits:
-    min_angle: float | None = spec(None, unit="rad", doc="lowest heading a steerable wheel may take")
-    max_angle: float | None = spec(None, unit="rad", doc="highest heading a steerable wheel may take")
+    min_angle: float | None = spec(None, unit="rad", doc="lowest heading a steerable wheel may take",
+                                   rule=angle(math.pi))
+    max_angle: float | None = spec(None, unit="rad", doc="highest heading a steerable wheel may take",
+                                   rule=angle(math.pi))
     max_rate: float | None = spec(None, unit="rad/s", doc="steering rate limit", rule="gt0")
     align_tolerance: float = spec(0.05, unit="rad", doc="heading error under which a wheel drives at full speed",
                                   rule="ge0")
+
+    def __post_init__(self) -> None:
+        lo, hi = self.min_angle, self.max_angle
+        if lo is not None and hi is not None and lo > hi:
+            raise Invalid(f"min_angle {lo:g} rad > max_angle {hi:g} rad: no heading is allowed", path="min_angle")
 
 
 @dataclass(frozen=True)
@@ -97,12 +103,3 @@ class Safety:
     traction: TractionSettings = spec(factory=TractionSettings)
     residual: ResidualSettings = spec(factory=ResidualSettings)
     tracking: TrackingSettings = spec(factory=TrackingSettings)
-
-
-def nan_to_none(m: Any) -> Any:
-    """ros2_controllers writes 'off' as NaN (``.nan`` in YAML); the schema stores it as None."""
-    if isinstance(m, dict):
-        return {k: nan_to_none(v) for k, v in m.items()}
-    if isinstance(m, float) and math.isnan(m):
-        return None
-    return m

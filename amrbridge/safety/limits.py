@@ -1,6 +1,6 @@
 """Per-axis velocity, acceleration and jerk limits with ros2_controllers' names and semantics.
 
-Parameters per axis (``linear.x``, ``linear.y``, ``angular.z``), each off when absent or NaN::
+Parameters per axis (``linear.x``, ``linear.y``, ``angular.z``), each off when absent or null::
 
     max_velocity, min_velocity            min defaults to −max
     max_acceleration, max_deceleration    |v| growing / shrinking, moving forward (deceleration defaults to

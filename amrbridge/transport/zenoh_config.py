@@ -31,13 +31,18 @@ import json
 import re
 import threading
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
+from amrbridge import schema
 from amrbridge.errors import ConfigError, LinkError
+from amrbridge.schema import Checked, Invalid, Rule, one_of, spec
+
+if TYPE_CHECKING:
+    from amrbridge.yamldoc import YamlDoc
 
 __all__ = [
     "DEFAULT_LISTEN",
@@ -60,7 +65,6 @@ _IP_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
 _OTHER_PROTOCOLS = frozenset({"unixsock-stream", "unixpipe", "serial", "vsock"})
 _LABEL = r"[A-Za-z0-9_](?:[A-Za-z0-9_-]*[A-Za-z0-9_])?"
 _HOSTNAME = re.compile(rf"{_LABEL}(?:\.{_LABEL})*")
-_KEYS = frozenset({"mode", "listen", "connect", "config_file", "key_prefix"})
 
 _MULTICAST_KEY = "scouting/multicast/enabled"
 _GOSSIP_KEY = "scouting/gossip/enabled"
@@ -78,17 +82,48 @@ def init_logging(level: str = "error") -> None:
             _log_done = True
 
 
+def _endpoints(listen: bool) -> Rule:
+    def check(value: tuple[str, ...]) -> bool | tuple[str, str]:
+        for i, item in enumerate(value):
+            try:
+                parse_endpoint(item, path="", listen=listen)
+            except ConfigError as exc:
+                return f"[{i}]", exc.reason
+            if item in value[:i]:
+                return f"[{i}]", f"endpoint {item!r} is listed twice"
+        return True
+    return Rule("endpoints proto/host:port" + ("" if listen else " (port > 0)"), check)
+
+
+def _key_expr(value: str) -> bool | str:
+    try:
+        _check_key_prefix(value, path="")
+    except ConfigError as exc:
+        return exc.reason
+    return True
+
+
 @dataclass(frozen=True, slots=True)
-class ZenohSettings:
+class ZenohSettings(Checked):
     """The ``zenoh:`` section of the robot YAML, validated. Endpoint lists are tuples."""
 
-    mode: str = "peer"
-    listen: tuple[str, ...] = DEFAULT_LISTEN
-    connect: tuple[str, ...] = ()
-    config_file: Path | None = None
-    key_prefix: str | None = None
+    mode: str = spec("peer", rule=one_of(*MODES), doc="zenoh session mode")
+    listen: tuple[str, ...] = spec(DEFAULT_LISTEN, rule=_endpoints(True),
+                                   doc="endpoints to listen on; [] = nowhere (the default in client mode)")
+    connect: tuple[str, ...] = spec((), rule=_endpoints(False),
+                                    doc="endpoints to connect to (a router, or peers); client mode needs one")
+    config_file: Path | None = spec(None, doc="the user's own zenoh json5 file (mode/listen/connect given here "
+                                              "override it); relative to the YAML file")
+    key_prefix: str | None = spec(None, rule=Rule("a plain zenoh key", _key_expr),
+                                  doc="key space of this robot; null = amr/<robot.name>")
     #: Which of mode/listen/connect the YAML named (they then override the user's zenoh file).
-    explicit: frozenset[str] = field(default=frozenset(), repr=False)
+    explicit: frozenset[str] = spec(frozenset(), internal=True, repr=False)
+
+    def __post_init__(self) -> None:
+        Checked.__post_init__(self)
+        if self.mode == "client" and not self.connect and self.config_file is None:
+            raise Invalid("client mode needs at least one connect endpoint (multicast scouting is off)",
+                          path="connect")
 
     @classmethod
     def from_mapping(cls, m: Mapping[str, Any] | None, path: str = "zenoh", *,
@@ -170,53 +205,17 @@ def _check_key_prefix(value: Any, *, path: str) -> str:
 
 
 def from_mapping(m: Mapping[str, Any] | None, path: str = "zenoh", *,
-                 base_dir: str | Path | None = None) -> ZenohSettings:
+                 base_dir: str | Path | None = None, doc: YamlDoc | None = None) -> ZenohSettings:
     """Validate the ``zenoh:`` mapping (``None`` means the section is absent: all defaults).
 
-    A relative ``config_file`` is resolved against *base_dir* (the robot YAML's folder) when given.
-    Errors are :class:`ConfigError` naming the path, e.g. ``zenoh.listen[1]``.
+    The keys are declared once, on :class:`ZenohSettings`; the schema loader reads them. A relative
+    ``config_file`` is resolved against *base_dir* (the robot YAML's folder) when given. Errors are
+    :class:`ConfigError` naming the path, e.g. ``zenoh.listen[1]`` (and the file and line with *doc*).
     """
-    if m is None:
-        return ZenohSettings()
-    if not isinstance(m, Mapping):
-        raise ConfigError(f"expected a mapping, got {type(m).__name__}", path=path)
-    for key in m:
-        if key not in _KEYS:
-            raise ConfigError(f"unknown key (expected one of {', '.join(sorted(_KEYS))})",
-                              path=f"{path}.{key}")
-    explicit = set()
-    mode = "peer"
-    if "mode" in m:
-        mode = m["mode"]
-        if mode not in MODES:
-            raise ConfigError(f"expected one of {', '.join(MODES)}, got {mode!r}", path=f"{path}.mode")
-        explicit.add("mode")
-    listen = DEFAULT_LISTEN
-    if "listen" in m:
-        listen = _endpoint_list(m["listen"], path=f"{path}.listen", listen=True)
-        explicit.add("listen")
-    elif mode == "client":
-        listen = ()  # a client listens nowhere unless told to
-    connect: tuple[str, ...] = ()
-    if "connect" in m:
-        connect = _endpoint_list(m["connect"], path=f"{path}.connect", listen=False)
-        explicit.add("connect")
-    config_file = None
-    if m.get("config_file") is not None:
-        raw = m["config_file"]
-        if not isinstance(raw, str | Path) or not str(raw):
-            raise ConfigError(f"expected a file path, got {raw!r}", path=f"{path}.config_file")
-        config_file = Path(raw).expanduser()
-        if not config_file.is_absolute() and base_dir is not None:
-            config_file = Path(base_dir) / config_file
-    key_prefix = None
-    if m.get("key_prefix") is not None:
-        key_prefix = _check_key_prefix(m["key_prefix"], path=f"{path}.key_prefix")
-    if mode == "client" and not connect and config_file is None:
-        raise ConfigError("client mode needs at least one connect endpoint (multicast scouting is off)",
-                          path=f"{path}.connect")
-    return ZenohSettings(mode=mode, listen=listen, connect=connect, config_file=config_file,
-                         key_prefix=key_prefix, explicit=frozenset(explicit))
+    settings = schema.build(ZenohSettings, m, path, doc, base_dir=None if base_dir is None else Path(base_dir))
+    named = frozenset(k for k in ("mode", "listen", "connect") if isinstance(m, Mapping) and k in m)
+    listen = () if settings.mode == "client" and "listen" not in named else settings.listen
+    return replace(settings, listen=listen, explicit=named)
 
 
 def _insert(config: zenoh.Config, key: str, value: Any) -> None:
