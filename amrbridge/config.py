@@ -335,9 +335,10 @@ def unobserved_motions(model: DriveModel) -> str | None:
     if not lost:
         return None
     d = model.degrees()
-    return (f"the wheel encoders cannot observe {' and '.join(lost)}: forward kinematics has rank {rank} but "
-            f"the drive can move in {d.mobility} directions (mobility {d.mobility}); wheels all at one point, "
-            f"or too few measured wheels")
+    return (f"the wheel encoders cannot observe {' and '.join(lost)}: forward kinematics determines {rank} of the "
+            f"3 twist components (rank {rank}) while the drive can move in {d.mobility} directions (mobility "
+            f"{d.mobility}), so odometry would miss a motion the drive can make (wheels all at one point, or too "
+            f"few measured wheels)")
 
 
 # ---------------------------------------------------------------------------------------------- can.options

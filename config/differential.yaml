@@ -11,3 +11,7 @@ protocol:
   wheels:
     left:  {node_id: 1, ticks_per_rev: 4096}
     right: {node_id: 2, ticks_per_rev: 4096}
+limits:                      # wheel: (1.0 + 2.0·0.25) / 0.1 = 15 rad/s, (1.0 + 3.0·0.25) / 0.1 = 17.5 rad/s²
+  linear:  {x: {max_velocity: 1.0, max_acceleration: 1.0}}
+  angular: {z: {max_velocity: 2.0, max_acceleration: 3.0}}
+  max_wheel_speed: 15.0

@@ -10,3 +10,7 @@ protocol:
     rear_left:   {node_id: 1, gear_ratio: 10.0}
     rear_right:  {node_id: 2, gear_ratio: 10.0, invert: true}
     front_right: {node_id: 3, gear_ratio: 10.0, invert: true}
+limits:                      # wheel: (vx + vy + (l_x + l_y)·ω) / r = (1.0 + 0.8 + 0.5·1.5) / 0.076 ≈ 34 rad/s
+  linear:  {x: {max_velocity: 1.0, max_acceleration: 0.4}, y: {max_velocity: 0.8, max_acceleration: 0.4}}
+  angular: {z: {max_velocity: 1.5, max_acceleration: 1.0}}
+  max_wheel_speed: 30.0

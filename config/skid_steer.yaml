@@ -9,3 +9,7 @@ protocol:
     rear_left:   {node_id: 2}
     rear_right:  {node_id: 3}
     front_right: {node_id: 4}
+limits:                      # wheel: (1.2 + 1.5·0.275) / 0.12 ≈ 13.4 rad/s
+  linear:  {x: {max_velocity: 1.2, max_acceleration: 1.0}}
+  angular: {z: {max_velocity: 1.5, max_acceleration: 2.0}}
+  max_wheel_speed: 14.0

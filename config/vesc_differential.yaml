@@ -7,3 +7,7 @@ protocol:
   wheels:
     left:  {node_id: 23, gear_ratio: 5.0, pole_pairs: 7}
     right: {node_id: 24, gear_ratio: 5.0, pole_pairs: 7, invert: true}
+limits:                      # wheel: (1.5 + 3.0·0.21) / 0.08 ≈ 27 rad/s, (1.0 + 2.0·0.21) / 0.08 ≈ 18 rad/s²
+  linear:  {x: {max_velocity: 1.5, max_acceleration: 1.0}}
+  angular: {z: {max_velocity: 3.0, max_acceleration: 2.0}}
+  max_wheel_speed: 25.0

@@ -110,11 +110,25 @@ async def test_separate_process_drives_the_robot_and_it_stops(port):
 PRESETS = sorted(p for p in (ROOT / "config").glob("*.yaml") if p.name != "differential_vcan.yaml")
 
 
+def drivable(cfg, twist) -> np.ndarray:
+    """``twist`` with vy and wz halved until the gate drives it from rest on every tick (an Ackermann car's
+    steering limits refuse the sharp default curve)."""
+    from amrbridge.safety.gate import CommandGate
+
+    twist = np.array(twist, dtype=float)
+    for _ in range(6):
+        gate = CommandGate(cfg.drive.model, cfg.limits, cfg.safety)
+        if all(gate.step(twist, 1.0 / cfg.control.control_rate).refused is None for _ in range(200)):
+            return twist
+        twist[1:] *= 0.5
+    raise AssertionError(f"no drivable twist for {cfg.source}")
+
+
 @pytest.mark.parametrize("path", PRESETS, ids=lambda p: p.stem)
 async def test_every_drive_follows_a_command_and_odometry_matches_truth(path, port):
     cfg = test_config(path, port=port)
     model = cfg.drive.model
-    twist = model.project_feasible([0.3, 0.15, 0.4])
+    twist = drivable(cfg, model.project_feasible([0.3, 0.15, 0.4]))
     async with Bridge(cfg, simulate=True) as bridge:
         runner = asyncio.create_task(bridge.run())
         client = await asyncio.to_thread(Client, port, cfg.key_prefix)

@@ -18,6 +18,14 @@ zenoh:
   listen: [tcp/127.0.0.1:7447]
   connect: []
 control: {control_rate: 50, cmd_vel_timeout: 0.5}
+# Conservative limits within what the simulated drives can do (sim.max_acceleration: 20 rad/s² per wheel).
+# A wheel's rim speed is v ± ω·d (d = 0.25 m), its angular speed that over r = 0.1 m:
+#   speed  (1.0 m/s + 2.0 rad/s · 0.25 m) / 0.1 m   = 15 rad/s     (= max_wheel_speed)
+#   accel  (1.0 m/s² + 3.0 rad/s² · 0.25 m) / 0.1 m = 17.5 rad/s²  (< 20)
+limits:
+  linear:  {x: {max_velocity: 1.0, max_acceleration: 1.0}}     # m/s, m/s² (deceleration: the same)
+  angular: {z: {max_velocity: 2.0, max_acceleration: 3.0}}     # rad/s, rad/s²
+  max_wheel_speed: 15.0                                        # rad/s: the whole twist is scaled down
 # The simulated drives stop when setpoints are missing for 0.2 s (real amr_drive firmware: 50 ms); the
 # in-process simulator shares the bridge's event loop, which a busy machine can stall for longer than 50 ms.
 sim: {watchdog: 0.2}
