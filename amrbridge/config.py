@@ -148,9 +148,10 @@ class WheelSection(Checked):
                               doc="β: wheel plane angle (a steerable wheel's initial one); null = 0 or from heading")
     heading: float | None = spec(None, unit="rad", rule=angle(),
                                  doc="instead of beta: the rolling direction from x, CCW (heading = α + β − π/2)")
-    gamma: float = spec(0.0, unit="rad", rule=angle(math.pi / 2),
+    gamma: float = spec(0.0, unit="rad", rule=angle(math.pi / 2, open_interval=True),
                         doc="Swedish only: roller angle to the wheel plane (0 = omni, ±45deg = mecanum)")
-    offset: float = spec(0.0, unit="m", rule=between(0, 5), doc="castor only: d_c, steering axis → contact point")
+    offset: float = spec(0.0, unit="m", rule=between(0, 5),
+                         doc="castor only (> 0 there): d_c, steering axis → contact point")
     measured: bool | None = spec(None, doc="has an encoder that enters forward kinematics; null = true except "
                                            "castor and spherical")
     skid: bool = spec(False, doc="meant to slip sideways (skid-steer): not a sliding constraint in odometry")
@@ -381,6 +382,8 @@ def check_can(section: CanSection) -> None:
         if key in _RESERVED_OPTIONS:
             where = "the protocol" if key == "can_filters" else f"can.{key}"
             raise Invalid(f"'{key}' is not an option: amrbridge sets it from {where}", path=f"options.{key}")
+    if not section.options:
+        return
     accepted = interface_options(section.interface)
     if accepted is None:
         return
@@ -602,6 +605,7 @@ def reference_markdown() -> str:
             "`drive.type` picks the keys: a preset (the seed's drives) takes its geometry parameters and may "
             "override single wheels by name under `wheels` (any key of a generic wheel); `generic` takes the "
             "wheel list. Presets, their wheels and degrees: README, \"Drive types\".", ""]
+    out += _table([r for r in rows["drive (generic)"] if r.path == "drive.type"]) + [""]
     for kind in DRIVE_SECTIONS:
         out += [f"### drive.type: {kind.value}", ""]
         section = rows[f"drive ({kind.value})"]

@@ -99,13 +99,18 @@ def off_or_between(lo: float, hi: float) -> Rule:
     return Rule(f"0 (off) or within [{_num(lo)}, {_num(hi)}]", lambda v: v == 0 or lo <= v <= hi, lo=0, hi=hi)
 
 
-def angle(limit: float = 2 * math.pi) -> Rule:
-    """|v| ≤ limit [rad], with a hint for degrees written without the suffix."""
+def angle(limit: float = 2 * math.pi, *, open_interval: bool = False) -> Rule:
+    """|v| ≤ limit [rad] (< limit - 1e-6 when open), with a hint for degrees written without the suffix."""
+    hi = limit - 1e-6 if open_interval else limit + 1e-12
+    text = f"within ({-limit:.4g}, {limit:.4g})" if open_interval else f"within [{-limit:.4g}, {limit:.4g}]"
+
     def check(v: float) -> bool | str:
-        if abs(v) <= limit + 1e-12:
+        if abs(v) <= hi:
             return True
-        return f"must be within [{-limit:.4g}, {limit:.4g}] rad, got {v:g} (degrees? write {v:g}deg)"
-    return Rule(f"within [{-limit:.4g}, {limit:.4g}]", check, lo=-limit, hi=limit)
+        # a round number beyond a turn was most likely meant in degrees
+        hint = f" (degrees? write {v:g}deg)" if abs(v) > 2 * math.pi and v == round(v, 2) else ""
+        return f"must be {text} rad, got {v:g}{hint}"
+    return Rule(text, check, lo=-hi if open_interval else -limit, hi=hi if open_interval else limit)
 
 
 def one_of(*choices: str) -> Rule:

@@ -89,7 +89,8 @@ class YamlDoc:
         p = path
         while p and p not in self.lines:
             p = parent(p)
-        return ConfigError(message, path=path or None, line=self.lines.get(p), source=self.source)
+        line = self.lines.get(p) if p else None  # a key the file does not have: no line to point at
+        return ConfigError(message, path=path or None, line=line, source=self.source)
 
     @property
     def base_dir(self) -> Path | None:
@@ -105,16 +106,16 @@ class YamlDoc:
         parts = split_path(path, flag)
         node = self.data
         walked = ""
-        for part, nxt in zip(parts, parts[1:] + [None], strict=True):
+        for part, nxt in zip(parts, [*parts[1:], None], strict=True):
             here = _join(walked, part)
             if nxt is None:
                 _assign(node, part, value, here, flag)
             else:
                 child = _get(node, part)
                 if child is None:
-                    child = {} if isinstance(nxt, str) else None
-                    if child is None:
-                        raise ConfigError(f"{walked or 'the document'} has no list here", path=here, source=flag)
+                    if isinstance(nxt, int):
+                        raise ConfigError(f"not a list, so it has no item [{nxt}]", path=here, source=flag)
+                    child = {}
                     _assign(node, part, child, here, flag)
                 node = child
             walked = here
@@ -153,8 +154,10 @@ def _get(node: Any, part: str | int) -> Any:
 
 def _assign(node: Any, part: str | int, value: Any, here: str, flag: str) -> None:
     if isinstance(part, int):
-        if not isinstance(node, list) or part >= len(node):
-            raise ConfigError(f"no list item {part} to set", path=here, source=flag)
+        if not isinstance(node, list):
+            raise ConfigError(f"not a list, so it has no item [{part}]", path=parent(here), source=flag)
+        if part >= len(node):
+            raise ConfigError(f"no item [{part}] (the list has {len(node)})", path=here, source=flag)
         node[part] = value
     elif isinstance(node, dict):
         node[part] = value
@@ -249,7 +252,10 @@ def parse_yaml(text: str, source: str = "<string>") -> YamlDoc:
 
 def parse_value(text: str, flag: str) -> Any:
     """One YAML value from the command line (``0.5``, ``90deg``, ``[tcp/127.0.0.1:7447]``, ``null``)."""
-    return _load(text, flag)[0]
+    try:
+        return _load(text, flag)[0]
+    except ConfigError as exc:  # a line number of a one-line flag value says nothing
+        raise ConfigError(exc.reason, source=flag) from None
 
 
 def load_yaml(path: str | Path) -> YamlDoc:

@@ -37,6 +37,15 @@ def test_examples_load(path):
     assert cfg.as_dict()["drive"]["type"] == cfg.drive.type.value
 
 
+def test_readme_configuration_example_loads():
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    section = readme[readme.index("## Configuration"):]
+    example = section[section.index("```yaml\n") + 8:section.index("```\n", section.index("```yaml"))]
+    cfg = load_config_text(example, source="README.md")
+    assert cfg.limits.steering.max_angle == pytest.approx(math.radians(35))
+    assert cfg.drive.model.wheels[1].radius == 0.101 and cfg.protocol.wheels[1].invert
+
+
 def test_embedded_default():
     cfg = load_config(None)
     assert cfg.drive.type is DriveType.DIFFERENTIAL

@@ -84,6 +84,11 @@ def protocol_spec(section: ProtocolSection, model: DriveModel) -> ProtocolSpec:
         return ProtocolSpec(profile=section.profile, dbc=None if section.dbc is None else str(section.dbc),
                             wheels=tuple(ordered))
     except Invalid as exc:  # ProtocolSpec names wheels by index; the YAML by name
+        if section.wheels is None and exc.path and exc.path.endswith(".node_id"):
+            ids = _PROFILES[section.profile].node_ids
+            raise Invalid(f"the default node ids do not fit: {len(ordered)} wheels, profile {section.profile} has "
+                          f"node ids {ids.start}..{ids.stop - 1}; map the wheels in protocol.wheels",
+                          path="wheels") from None
         m = _INDEX.match(exc.path or "")
         path = exc.path if m is None else f"wheels.{model.wheel_names[int(m.group(1))]}{exc.path[m.end():]}"
         raise Invalid(exc.reason, path=path) from None
