@@ -37,6 +37,15 @@ def test_examples_load(path):
     assert cfg.as_dict()["drive"]["type"] == cfg.drive.type.value
 
 
+def test_readme_configuration_example_loads():
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    section = readme[readme.index("## Configuration"):]
+    example = section[section.index("```yaml\n") + 8:section.index("```\n", section.index("```yaml"))]
+    cfg = load_config_text(example, source="README.md")
+    assert cfg.limits.steering.max_angle == pytest.approx(math.radians(35))
+    assert cfg.drive.model.wheels[1].radius == 0.101 and cfg.protocol.wheels[1].invert
+
+
 def test_embedded_default():
     cfg = load_config(None)
     assert cfg.drive.type is DriveType.DIFFERENTIAL
@@ -72,10 +81,10 @@ def test_preset_geometry_override_by_wheel_name():
     ("robot: {name: t1}\n", "drive", None, "required"),
     (BASE.replace("differential", "hovercraft"), "drive.type", 3, "differential | skid_steer"),
     (BASE.replace("  wheel_separation: 0.5\n", ""), "drive.wheel_separation", None, "required"),
-    (BASE.replace("0.5", "-0.5"), "drive.wheel_separation", 5, "must be > 0"),
-    (BASE.replace("0.5", "abc"), "drive.wheel_separation", 5, "finite number"),
+    (BASE.replace("0.5", "-0.5"), "drive.wheel_separation", 5, "must be within [0.01, 50] m, got -0.5"),
+    (BASE.replace("0.5", "abc"), "drive.wheel_separation", 5, "expected a number [m], got 'abc'"),
     (BASE + "  wheel_seperation: 0.5\n", "drive.wheel_seperation", 6, "unknown key"),
-    (BASE + "control: {control_rate: 0}\n", "control.control_rate", 6, "must be > 0"),
+    (BASE + "control: {control_rate: 0}\n", "control.control_rate", 6, "must be within [0.1, 2000] Hz, got 0"),
     (BASE + "control: {cmd_vel_timout: 1}\n", "control.cmd_vel_timout", 6, "unknown key"),
     (BASE + "can: {bitrate: fast}\n", "can.bitrate", 6, "whole number"),
     (BASE + "odom: {}\n", "odom", 6, "unknown section"),
