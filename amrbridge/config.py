@@ -32,6 +32,7 @@ from amrbridge.kinematics.drives import PRESETS, DriveType
 from amrbridge.kinematics.model import Coupling, DriveModel, SteeringGroup
 from amrbridge.kinematics.wheels import Wheel, WheelType, beta_from_heading
 from amrbridge.odometry import Integration
+from amrbridge.ros2.config import Ros2Section, load_ros2  # issue 12: the ros2 section
 from amrbridge.safety.config import Limits, Safety, nan_to_none
 from amrbridge.schema import spec
 from amrbridge.yamldoc import YamlDoc, load_yaml, parse_yaml
@@ -128,6 +129,7 @@ class Config:
     sim: SimSection
     limits: Limits = field(default_factory=Limits)
     safety: Safety = field(default_factory=Safety)
+    ros2: Ros2Section = field(default_factory=Ros2Section)
     source: str = "<embedded default>"
     raw: Mapping[str, Any] = field(default_factory=dict, repr=False)
 
@@ -150,6 +152,7 @@ class Config:
             "limits": _plain(self.limits),
             "safety": _plain(self.safety),
             "sim": _plain(self.sim),
+            "ros2": _plain(self.ros2),
         }
         return d
 
@@ -333,7 +336,7 @@ def _parse_zenoh(doc: YamlDoc, m: Any) -> Any:
 
 
 # ---------------------------------------------------------------------------------------------- entry points
-_SECTIONS = ("robot", "drive", "can", "protocol", "zenoh", "control", "limits", "safety", "sim")
+_SECTIONS = ("robot", "drive", "can", "protocol", "zenoh", "control", "limits", "safety", "sim", "ros2")
 
 
 def config_from_doc(doc: YamlDoc) -> Config:
@@ -361,6 +364,7 @@ def config_from_doc(doc: YamlDoc) -> Config:
         sim=sim,
         limits=schema.build(Limits, doc, "limits", nan_to_none(data.get("limits"))),
         safety=schema.build(Safety, doc, "safety", nan_to_none(data.get("safety"))),
+        ros2=load_ros2(doc, data.get("ros2")),
         source=doc.source,
         raw=data,
     )
@@ -403,7 +407,7 @@ def reference_markdown() -> str:
     from amrbridge.safety.config import Limits, Safety
 
     for name, cls in [("robot", RobotSection), ("can", CanSection), ("control", ControlSection),
-                      ("limits", Limits), ("safety", Safety), ("sim", SimSection)]:
+                      ("limits", Limits), ("safety", Safety), ("sim", SimSection), ("ros2", Ros2Section)]:
         out += [f"## {name}", "", "| key | default | unit | meaning |", "|---|---|---|---|"]
         for path, default, unit, doc in schema.describe(cls, name + "."):
             out.append(f"| `{path}` | {default} | {unit} | {doc.replace('|', '/')} |")

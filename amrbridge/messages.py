@@ -8,7 +8,8 @@ Outgoing:
 
 Incoming:
 
-* ``cmd_vel`` as JSON ``{"vx":…, "vy":…, "wz":…}`` or ``geometry_msgs/msg/Twist`` CDR
+* ``cmd_vel`` as JSON ``{"vx":…, "vy":…, "wz":…}``, ``geometry_msgs/msg/Twist`` CDR or, with the schema
+  named in the encoding (``application/cdr;geometry_msgs/msg/TwistStamped``), ``TwistStamped`` CDR
   (:func:`decode_cmd_vel`), with the encoding passed as a string (``str(sample.encoding)``);
 * e-stop (:func:`decode_estop`): any sample engages, only exactly ``{"clear": true}`` clears.
 
@@ -36,6 +37,7 @@ __all__ = [
     "CMD_VEL_MAX_BYTES",
     "REASONS",
     "TWIST_CDR_SIZE",
+    "TWIST_STAMPED_TYPE",
     "Command",
     "EstopAction",
     "OdometryEncoder",
@@ -43,6 +45,7 @@ __all__ = [
     "decode_cmd_vel",
     "decode_estop",
     "decode_twist_cdr",
+    "decode_twist_stamped_cdr",
     "encode_effective_config",
     "encode_json",
     "encode_odometry_cdr",
@@ -62,6 +65,7 @@ REASONS = frozenset({"too_large", "not_json", "schema", "not_finite", "cdr", "en
 
 ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
 TWIST_TYPE = "geometry_msgs/msg/Twist"
+TWIST_STAMPED_TYPE = "geometry_msgs/msg/TwistStamped"
 
 # Encodings as zenoh 1.x prints them (str(zenoh.Encoding.X)); a ";schema" suffix is ignored.
 _JSON_ENCODINGS = frozenset({"application/json", "text/json", "text/plain", "zenoh/string"})
@@ -359,6 +363,18 @@ def decode_twist_cdr(payload: bytes | bytearray | memoryview) -> tuple[float, fl
     return lx, ly, az
 
 
+def decode_twist_stamped_cdr(payload: bytes | bytearray | memoryview) -> tuple[float, float, float]:
+    """``(twist.linear.x, twist.linear.y, twist.angular.z)`` of a CDR ``geometry_msgs/msg/TwistStamped``
+    (either byte order), through rosbags; raises :class:`PayloadError` ("cdr"). The header is not used."""
+    from rosbags.serde import SerdeError
+
+    try:
+        msg = _typestore().deserialize_cdr(bytes(payload), TWIST_STAMPED_TYPE)
+    except SerdeError as err:
+        raise PayloadError("cdr", f"not a TwistStamped: {err}") from None
+    return msg.twist.linear.x, msg.twist.linear.y, msg.twist.angular.z
+
+
 # --------------------------------------------------------------------------- cmd_vel in
 
 def _no_constants(name: str) -> Any:
@@ -413,8 +429,13 @@ def _command_from_json(obj: Any) -> Command:
     return Command(*values)
 
 
-def _command_from_cdr(data: bytes) -> Command:
-    vx, vy, wz = decode_twist_cdr(data)
+def _command_from_cdr(data: bytes, schema: str = "") -> Command:
+    if schema == TWIST_STAMPED_TYPE:
+        vx, vy, wz = decode_twist_stamped_cdr(data)
+    elif schema in ("", TWIST_TYPE):
+        vx, vy, wz = decode_twist_cdr(data)
+    else:
+        raise PayloadError("encoding", f"unsupported CDR schema {schema!r} (use {TWIST_TYPE} or {TWIST_STAMPED_TYPE})")
     if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(wz)):
         raise PayloadError("not_finite", f"Twist has a non-finite value ({vx}, {vy}, {wz})")
     return Command(vx, vy, wz)
@@ -425,7 +446,8 @@ def decode_cmd_vel(payload: bytes | bytearray | memoryview, encoding: str | None
     """A velocity command from JSON ``{"vx","vy","wz"}`` or a CDR ``geometry_msgs/msg/Twist``.
 
     *encoding* is ``str(sample.encoding)``: JSON/text encodings parse JSON, ``application/cdr`` parses
-    CDR, zenoh's default (``zenoh/bytes``) or ``None`` sniffs: 52 bytes starting ``00 01 00 00`` or
+    CDR (a Twist, or the type its schema names: ``application/cdr;geometry_msgs/msg/TwistStamped``), zenoh's
+    default (``zenoh/bytes``) or ``None`` sniffs: 52 bytes starting ``00 01 00 00`` or
     ``00 00 00 00`` is CDR, anything else is tried as JSON. Missing axes are 0.0; unknown keys,
     duplicate keys, booleans, strings and ``{}`` are ``schema`` errors; NaN/±inf are ``not_finite``.
     """
@@ -436,7 +458,9 @@ def decode_cmd_vel(payload: bytes | bytearray | memoryview, encoding: str | None
     if kind == "other":
         raise PayloadError("encoding", f"unsupported encoding {encoding!r} (use application/json or "
                                        "application/cdr)")
-    if kind == "cdr" or (kind == "unset" and _looks_like_twist_cdr(data)):
+    if kind == "cdr":
+        return _command_from_cdr(data, encoding.split(";", 1)[1].strip() if ";" in encoding else "")
+    if kind == "unset" and _looks_like_twist_cdr(data):
         return _command_from_cdr(data)
     return _command_from_json(_parse_json(data))
 

@@ -1,6 +1,7 @@
 # The embedded default robot (`amrbridge run` with no --config, `make run`):
 # a differential drive on python-can's in-process virtual bus, the built-in drive firmware simulator in the
-# same process, and a Zenoh peer listening on loopback only.
+# same process, and a Zenoh router on loopback only (tcp/127.0.0.1:7447: where ROS 2 nodes with rmw_zenoh look
+# for their router) that also speaks ROS 2 (odom, tf, joint_states, cmd_vel).
 robot: {name: r1}
 drive:
   type: differential
@@ -14,10 +15,12 @@ protocol:
     left:  {node_id: 1, gear_ratio: 1.0, ticks_per_rev: 4096}
     right: {node_id: 2, gear_ratio: 1.0, ticks_per_rev: 4096}
 zenoh:
-  mode: peer
+  mode: router
   listen: [tcp/127.0.0.1:7447]
   connect: []
 control: {control_rate: 50, cmd_vel_timeout: 0.5}
 # The simulated drives stop when setpoints are missing for 0.2 s (real amr_drive firmware: 50 ms); the
 # in-process simulator shares the bridge's event loop, which a busy machine can stall for longer than 50 ms.
 sim: {watchdog: 0.2}
+# ROS 2 (rmw_zenoh's wire format): /odom, /tf, /joint_states out, /cmd_vel (Twist or TwistStamped) in
+ros2: {enabled: true}

@@ -73,6 +73,7 @@ class Bridge:
         self._reader: FrameReader | None = None
         self._session: Any = None
         self._zio: Any = None
+        self._ros2: Any = None  # ROS 2 hook (issue 12): amrbridge.ros2.endpoints.Ros2Endpoints when enabled
         self._tasks: list[asyncio.Task] = []
         self._stop = asyncio.Event()
         n = self.model.n_wheels
@@ -140,10 +141,18 @@ class Bridge:
         self._session = await asyncio.to_thread(open_session, cfg.zenoh)
         self._zio = ZenohEndpoints(self._session, cfg.key_prefix)
         self._cmd_slot = LatestSlot(loop, self._on_cmd_sample)
-        self._zio.declare(on_cmd_vel=lambda p, e, d: self._cmd_slot.put((p, e, d, time.monotonic())),
+        def on_cmd_vel(p: bytes, e: str, d: bool) -> None:  # Zenoh thread: hand over with the receive time
+            self._cmd_slot.put((p, e, d, time.monotonic()))
+
+        self._zio.declare(on_cmd_vel=on_cmd_vel,
                           on_estop=to_loop(loop, self._on_estop_sample),
                           status_reply=lambda: messages.encode_json(self.status_dict()),
                           config_reply=lambda: messages.encode_effective_config(cfg.as_dict()))
+        if cfg.ros2.enabled:  # ROS 2 hook (issue 12): the same cmd_vel handler as the JSON key
+            from amrbridge.ros2.endpoints import Ros2Endpoints
+
+            self._ros2 = Ros2Endpoints(self._session, cfg)
+            self._ros2.declare(on_cmd_vel=on_cmd_vel)
         self._tasks = [loop.create_task(c, name=n) for n, c in (
             ("control", self._control_loop()), ("heartbeat", self._heartbeat_loop()),
             ("status", self._status_loop()), ("watchdog", self._watchdog_loop()),
@@ -194,6 +203,9 @@ class Bridge:
             self._enable(False)
         self.state = State.STOPPED
         self.notifier.stopping()
+        if self._ros2 is not None:  # ROS 2 hook (issue 12): its tokens go with the amr key space's
+            self._ros2.close()
+            self._ros2 = None
         if self._zio is not None:
             self._zio.close()
             self._zio = None
@@ -256,6 +268,8 @@ class Bridge:
             zio.pose.put(messages.encode_pose_json(step.stamp, step.seq, p.x, p.y, p.theta, t.vx, t.vy, t.wz))
         if zio.odom_matched:  # the CDR encode is ~5 µs: skip it while nobody listens
             zio.odom.put(self._odom_encoder.encode(step.stamp, p.x, p.y, p.theta, t.vx, t.vy, t.wz))
+        if self._ros2 is not None:  # ROS 2 hook (issue 12): odom, tf, joint_states
+            self._ros2.publish_step(step, self.estimator.wheels)
 
     def _slip_checks(self, step: OdometryStep) -> None:
         """Check 3 (residual) on every odometry step of a redundant drive; check 4 runs on the control tick."""

@@ -9,6 +9,11 @@ Loopback by default, never multicast unless asked::
       config_file: /etc/amrbridge/zenoh.json5   # optional, the user's own zenoh file
       key_prefix: amr/robot1            # optional; the service defaults to amr/<robot name>
 
+Router mode is what ROS 2 nodes with rmw_zenoh expect on ``tcp/localhost:7447`` (the embedded default runs
+the bridge as that router, so no ``rmw_zenohd`` is needed): a router must listen somewhere. Where an
+``rmw_zenohd`` already runs, the bridge is a peer that connects to it (``config/ros2_rmw_zenohd.yaml``); a
+router that cannot bind its port says so.
+
 How :func:`build_config` merges a user file with the YAML:
 
 * ``mode``, ``listen`` and ``connect`` from the YAML override the file when the YAML names them.
@@ -212,6 +217,9 @@ def from_mapping(m: Mapping[str, Any] | None, path: str = "zenoh", *,
     key_prefix = None
     if m.get("key_prefix") is not None:
         key_prefix = _check_key_prefix(m["key_prefix"], path=f"{path}.key_prefix")
+    if mode == "router" and not listen and config_file is None:
+        raise ConfigError("router mode needs at least one listen endpoint (ROS 2 nodes look for their router "
+                          "on tcp/localhost:7447)", path=f"{path}.listen")
     if mode == "client" and not connect and config_file is None:
         raise ConfigError("client mode needs at least one connect endpoint (multicast scouting is off)",
                           path=f"{path}.connect")
@@ -318,6 +326,11 @@ def open_session(settings: ZenohSettings | zenoh.Config) -> zenoh.Session:
         return zenoh.open(config)
     except zenoh.ZError as err:
         where = f"mode={mode} listen={listen} connect={connect}"
-        exc = LinkError(f"cannot open zenoh session ({where}): {err}")
+        hint = ""
+        if "Address already in use" in str(err):
+            hint = (" — another process listens there already; if it is a Zenoh router (rmw_zenohd), connect to "
+                    "it instead: zenoh: {mode: peer, connect: [tcp/127.0.0.1:7447], listen: [tcp/127.0.0.1:0]} "
+                    "(config/ros2_rmw_zenohd.yaml)")
+        exc = LinkError(f"cannot open zenoh session ({where}): {err}{hint}")
         exc.endpoints = {"listen": listen, "connect": connect}  # type: ignore[attr-defined]
         raise exc from err

@@ -1,0 +1,188 @@
+"""The bridge as a ROS 2 node on its Zenoh session, in rmw_zenoh's wire format (all ROS 2 I/O lives here).
+
+::
+
+    ros = Ros2Endpoints(session, config)       # config.ros2 enabled
+    ros.declare(on_cmd_vel=handler)            # node token; publishers + tokens; cmd_vel subscriptions + tokens
+    ros.publish_step(step, estimator.wheels)   # on every published pose: odom, tf, joint_states (if anyone listens)
+    ros.close()                                # tokens first, then the rest; twice is safe
+
+Published (each put carries the 33-byte attachment, see attachment.py; a topic nobody subscribes to is not
+even encoded): ``odom`` nav_msgs/Odometry, ``tf`` tf2_msgs/TFMessage (odom → base_link, when
+``enable_odom_tf``), ``joint_states`` sensor_msgs/JointState (when ``publish_joint_states``). Subscribed:
+``cmd_vel`` as geometry_msgs/Twist and as geometry_msgs/TwistStamped; both hand ``(payload, encoding,
+is_delete)`` to ``on_cmd_vel`` — the same handler and the same decoder (:func:`amrbridge.messages.
+decode_cmd_vel`) as ``amr/<robot>/cmd_vel``, so a ROS command is admitted, limited, timed out and refused
+exactly like a JSON one. The encoding handed over names the ROS type (``application/cdr;<type>``): rmw_zenoh
+does not set one on its samples.
+
+QoS announced: reliable, volatile, keep-last (depth 10; tf 100, as tf2_ros' broadcaster). Callbacks run on
+Zenoh's threads and only copy the bytes and hand them over; ``publish_step`` runs on the caller's thread.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import zenoh
+
+from amrbridge.kinematics.wheels import WheelType
+from amrbridge.messages import TWIST_STAMPED_TYPE, TWIST_TYPE
+from amrbridge.ros2.attachment import encode_attachment, gid_for
+from amrbridge.ros2.cdr import (
+    JOINT_STATE_TYPE,
+    ODOMETRY_TYPE,
+    TF_TYPE,
+    JointStateEncoder,
+    OdometryEncoder,
+    TransformEncoder,
+)
+from amrbridge.ros2.keys import EntityKind, Qos, Reliability, data_keyexpr, endpoint_token, node_token
+from amrbridge.ros2.type_hash import type_hash
+
+log = logging.getLogger(__name__)
+
+__all__ = ["QOS", "RosPublisher", "Ros2Endpoints", "joint_names"]
+
+NODE_ID = 0
+QOS = {"odom": Qos(), "tf": Qos(depth=100), "joint_states": Qos(), "cmd_vel": Qos()}
+
+
+def joint_names(model: Any) -> tuple[list[str], list[tuple[int, str]]]:
+    """JointState names and their sources (wheel index, "wheel" | "steering"): every measured wheel's
+    ``<name>_wheel_joint``, then every steerable wheel's ``<name>_steering_joint``."""
+    sources = [(i, "wheel") for i, w in enumerate(model.wheels)
+               if w.measured and w.type not in (WheelType.CASTOR, WheelType.SPHERICAL)]
+    sources += [(i, "steering") for i, w in enumerate(model.wheels) if w.type is WheelType.STEERABLE]
+    return [f"{model.wheels[i].name}_{kind}_joint" for i, kind in sources], sources
+
+
+class RosPublisher:
+    """One ROS publisher: a Zenoh publisher on the data key, its liveliness token, its sequence number and GID.
+
+    ``matched`` says whether any subscriber listens (Zenoh matching status, updated from Zenoh's thread)."""
+
+    def __init__(self, session: zenoh.Session, key: str, token: str, qos: Qos) -> None:
+        self.key = key
+        self.token = token
+        self.gid = gid_for(token)
+        self.sequence_number = 0  # of the last put; the first put carries 1
+        self.matched = False
+        self._pub: Any = session.declare_publisher(
+            key, encoding=zenoh.Encoding.APPLICATION_CDR, congestion_control=zenoh.CongestionControl.DROP,
+            reliability=zenoh.Reliability.RELIABLE if qos.reliability is Reliability.RELIABLE
+            else zenoh.Reliability.BEST_EFFORT)
+        self._listener: Any = self._pub.declare_matching_listener(self._on_matching)
+        self.matched = bool(self._pub.matching_status.matching)
+        self._token: Any = session.liveliness().declare_token(token)
+
+    def _on_matching(self, status: Any) -> None:  # Zenoh thread: one attribute store
+        self.matched = bool(status.matching)
+
+    def put(self, payload: bytes) -> None:
+        self.sequence_number += 1
+        self._pub.put(payload, attachment=encode_attachment(self.sequence_number, time.time_ns(), self.gid))
+
+    def undeclare(self) -> None:
+        """Token first (the graph sees the publisher go), then the listener and the publisher; twice is safe."""
+        for name in ("_token", "_listener", "_pub"):
+            entity = getattr(self, name)
+            setattr(self, name, None)
+            if entity is not None:
+                with contextlib.suppress(Exception):
+                    entity.undeclare()
+        self.matched = False
+
+
+class Ros2Endpoints:
+    """Everything the bridge declares as a ROS 2 node. Built from the whole config: ``ros2`` (names, what to
+    publish, covariances), ``control`` (frame ids), the drive model (joint names)."""
+
+    def __init__(self, session: zenoh.Session, config: Any) -> None:
+        sec = config.ros2
+        ctl = config.control
+        self.session = session
+        self.section = sec
+        self.zid = str(session.info.zid())
+        self.node_token = node_token(sec.domain_id, self.zid, NODE_ID, sec.namespace, sec.node_name)
+        self.publishers: dict[str, RosPublisher] = {}
+        self._odom = OdometryEncoder(ctl.frame_id, ctl.child_frame_id, pose_covariance=sec.pose_covariance_diagonal,
+                                     twist_covariance=sec.twist_covariance_diagonal, path="ros2")
+        self._tf = TransformEncoder(ctl.frame_id, ctl.child_frame_id) if sec.enable_odom_tf else None
+        names, self._joints = joint_names(config.drive.model)
+        self._joint_states = JointStateEncoder(names) if sec.publish_joint_states and names else None
+        self._declared: list[Any] = []  # node token, subscribers, subscription tokens (undeclared in reverse)
+        self._next_id = NODE_ID + 1
+        self.subscription_tokens: list[str] = []
+
+    def _entity(self, kind: EntityKind, which: str, ros_type: str) -> tuple[str, str]:
+        """(data key, token) of the next endpoint of this node on topic ``which``."""
+        sec = self.section
+        topic = sec.topic(which)
+        h = type_hash(ros_type)
+        token = endpoint_token(sec.domain_id, self.zid, NODE_ID, self._next_id, kind, sec.namespace, sec.node_name,
+                               topic, ros_type, h, QOS[which])
+        self._next_id += 1
+        return data_keyexpr(sec.domain_id, topic, ros_type, h), token
+
+    def declare(self, *, on_cmd_vel: Callable[[bytes, str, bool], None]) -> None:
+        """Announce the node, then its publishers and the two cmd_vel subscriptions."""
+        s = self.session
+        self._declared.append(s.liveliness().declare_token(self.node_token))
+        outputs = [("odom", ODOMETRY_TYPE)]
+        if self._tf is not None:
+            outputs.append(("tf", TF_TYPE))
+        if self._joint_states is not None:
+            outputs.append(("joint_states", JOINT_STATE_TYPE))
+        for which, ros_type in outputs:
+            key, token = self._entity(EntityKind.PUBLISHER, which, ros_type)
+            self.publishers[which] = RosPublisher(s, key, token, QOS[which])
+        for ros_type in (TWIST_TYPE, TWIST_STAMPED_TYPE):
+            key, token = self._entity(EntityKind.SUBSCRIPTION, "cmd_vel", ros_type)
+            encoding = f"application/cdr;{ros_type}"
+
+            def cb(sample: zenoh.Sample, encoding: str = encoding) -> None:  # Zenoh thread: copy and hand over
+                on_cmd_vel(sample.payload.to_bytes(), encoding, sample.kind == zenoh.SampleKind.DELETE)
+
+            self._declared.append(s.declare_subscriber(key, cb))
+            self._declared.append(s.liveliness().declare_token(token))
+            self.subscription_tokens.append(token)
+
+    def publish_step(self, step: Any, wheels: Sequence[Any]) -> None:
+        """Publish one odometry step (``OdometryStep``) and the wheels' states (``WheelState``: position [rad],
+        velocity [rad/s], steering heading [rad]) on the topics someone subscribes to."""
+        pubs = self.publishers
+        p, t = step.pose, step.twist
+        odom = pubs.get("odom")
+        if odom is not None and odom.matched:
+            odom.put(self._odom.encode(step.stamp, p.x, p.y, p.theta, t.vx, t.vy, t.wz))
+        tf = pubs.get("tf")
+        if tf is not None and tf.matched:
+            tf.put(self._tf.encode(step.stamp, p.x, p.y, p.theta))  # type: ignore[union-attr]
+        js = pubs.get("joint_states")
+        if js is not None and js.matched:
+            positions, velocities = [], []
+            for i, kind in self._joints:
+                w = wheels[i]
+                if kind == "wheel":
+                    positions.append(w.position)
+                    velocities.append(w.velocity)
+                else:  # a steering joint: its heading; its rate is not measured
+                    positions.append(w.steering)
+                    velocities.append(math.nan)
+            js.put(self._joint_states.encode(step.stamp, positions, velocities))  # type: ignore[union-attr]
+
+    def close(self) -> None:
+        """Undeclare everything: publishers (token first), subscriptions, the node token last. Twice is safe."""
+        for pub in self.publishers.values():
+            pub.undeclare()
+        self.publishers = {}
+        while self._declared:
+            entity = self._declared.pop()
+            with contextlib.suppress(Exception):
+                entity.undeclare()
