@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import asyncio_for_robotics as afor
 import pyzeros
 import zenoh
+from pyzeros.builtin_msgs import Attachment
 from ros2_pyterfaces.cyclone import all_msgs, idl
 
 
@@ -49,11 +50,12 @@ def js_dict(m) -> dict:
 
 
 async def main(namespace: str, vx: float, wz: float, seconds: float, settle: float) -> dict:
+    Attachment().serialize()  # cydr compiles its kernels on first use (~15 s once): not inside the timed part
     last: dict = {}
     counts = {"odom": 0, "tf": 0, "joint_states": 0}
 
     async def collect(sub, key, convert) -> None:
-        async for msg in sub.listen_reliable():
+        async for msg in sub.listen():  # the newest message (the reliable listener logs every overflow)
             last[key] = convert(msg)
             counts[key] += 1
 
