@@ -28,6 +28,8 @@ EXPECTED = {
     "kinematics": ["differential.forward.vectorised", "mecanum.inverse.speedup", "steered.forward.scalar"],
     "soak": ["dropped_frames", "rss_slope", "frames_consumed_per_s"],
     "fleet": ["n1.poses_per_s_per_robot.min", "n1.lost", "max_n_sustained"],
+    "ros2": ["publish.today.max.cpu_per_pose", "publish.ros2.max.cpu_per_pose", "publish.ros2_extra.paced",
+             "ratio.max.ros2_over_today", "encode.odometry", "encode.tf", "encode.joint_states", "check.received"],
 }
 
 

@@ -7,7 +7,7 @@ sample without one. 33 bytes, little endian::
     offset 17  16 B    the publisher's GID, the same on every sample of this publisher
 
 Older rmw_zenoh (Humble before 0.1.2, Jazzy before 0.2.5) sent a key/value map instead; those releases cannot
-read this one.
+read this one. (Humble's keys carry ``TypeHashNotSupported`` instead of a type hash, so they never match ours.)
 
 The GID only has to be stable and unique per publisher (subscribers use it for ``message_info`` and
 per-publisher loss detection). rmw_zenoh derives it from the publisher's liveliness token with XXH3-128;

@@ -1,0 +1,122 @@
+"""ROS 2 topics: the CPU each pose costs to publish odom, tf and joint_states (rmw_zenoh format) on top of today's
+pose JSON + ``amr/<robot>/odom`` CDR, with a subscriber on every key so that nothing is skipped as unmatched.
+
+- ``publish.today.cpu_per_pose``: ``Bridge._publish_pose`` with the ROS 2 endpoints off (pose JSON + odom CDR,
+  two puts); ``publish.ros2.cpu_per_pose``: the same call with them on (+ Odometry, TFMessage, JointState, three
+  puts with attachments); ``publish.ros2_extra.cpu_per_pose`` is the difference, ``ratio.ros2_over_today``.
+  Process CPU (Zenoh's threads included), back to back (``max``) and one pose per ms (``paced``, where each put
+  also pays Zenoh's cross-thread hand-off).
+- ``encode.*``: the CDR encoders alone (this thread's CPU per message), where a faster encoder would help.
+
+The bridge's own session is a router on a free loopback port; the subscriber is a separate process
+(benchmarks/peer.py, a zenoh client) so that its work is not counted.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import math
+import time
+
+import common
+from common import CpuClock, Peer, Reporter
+
+
+def steps(n: int) -> list:
+    from amrbridge.estimator import OdometryStep
+    from amrbridge.odometry import Pose2D, Twist2D
+
+    t0 = time.time()
+    return [OdometryStep(t0 + 0.01 * k, k, Pose2D(0.01 * k, 0.002 * k, math.remainder(0.003 * k, math.tau)),
+                         Twist2D(0.5, 0.0, 0.3), 0.01, 0.0, None, (5.0, 5.3)) for k in range(n)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = common.base_parser(__doc__.splitlines()[0])
+    p.add_argument("--poses", type=int, default=None, help="poses per run")
+    args = p.parse_args(argv)
+    args.runs = args.runs or (1 if args.quick else 5)
+    return asyncio.run(bench(args, args.poses or (200 if args.quick else 3000)))
+
+
+async def bench(args, n: int) -> int:
+    from amrbridge import Bridge
+    from amrbridge.config import load_config
+    from amrbridge.estimator import WheelState
+    from amrbridge.ros2.endpoints import Ros2Endpoints
+    from amrbridge.service.zenoh_io import ZenohEndpoints
+    from amrbridge.transport.zenoh_config import loopback_config, open_session
+
+    cfg = load_config()  # the embedded default: differential, ROS 2 on
+    port = common.free_port()
+    cfg = dataclasses.replace(cfg, zenoh=dataclasses.replace(cfg.zenoh, listen=(f"tcp/127.0.0.1:{port}",)))
+    rep = Reporter("ros2", args.out)
+    session = open_session(loopback_config("router", listen=[f"tcp/127.0.0.1:{port}"]))
+    peer = None
+    bridge = Bridge(cfg)  # not entered: only its publishing step is used, on sessions made here
+    zio = ZenohEndpoints(session, cfg.key_prefix)
+    ros = Ros2Endpoints(session, cfg)
+    try:
+        zio.declare(on_cmd_vel=lambda *a: None, on_estop=lambda *a: None, status_reply=lambda: b"{}",
+                    config_reply=lambda: b"{}")
+        ros.declare(on_cmd_vel=lambda *a: None)
+        keys = [zio.key("pose"), zio.key("odom"), *(pub.key for pub in ros.publishers.values())]
+        peer = await Peer.start("count", "--connect", f"tcp/127.0.0.1:{port}", *(a for k in keys for a in ("--key", k)))
+        deadline = time.monotonic() + 10
+        while not (zio.pose_matched and zio.odom_matched and all(p.matched for p in ros.publishers.values())):
+            if time.monotonic() > deadline:
+                raise SystemExit("the subscriber never matched every key")
+            time.sleep(0.01)
+        wheels = [WheelState("left", position=1.0, velocity=5.0), WheelState("right", position=1.1, velocity=5.3)]
+        bridge.estimator.wheels[:] = wheels
+        batch = steps(n)
+        bridge._zio = zio
+        out: dict[str, list[float]] = {}
+        for _ in range(args.runs):
+            for mode, pause in (("max", 0.0), ("paced", 0.001)):
+                for variant, endpoints in (("today", None), ("ros2", ros)):
+                    bridge._ros2 = endpoints
+                    publish = bridge._publish_pose
+                    with CpuClock() as c:
+                        for step in batch:
+                            publish(step)
+                            if pause:
+                                time.sleep(pause)
+                    out.setdefault(f"{mode}.{variant}", []).append(c.process / n * 1e6)
+            odom, tf, js = ros._odom.encode, ros._tf.encode, ros._joint_states.encode
+            for name, fn in (("odometry", lambda s, e=odom: e(s.stamp, s.pose.x, s.pose.y, s.pose.theta, 0.5, 0, 0)),
+                             ("tf", lambda s, e=tf: e(s.stamp, s.pose.x, s.pose.y, s.pose.theta)),
+                             ("joint_states", lambda s, e=js: e(s.stamp, [1.0, 1.1], [5.0, 5.3]))):
+                with CpuClock() as c:
+                    for step in batch:
+                        fn(step)
+                out.setdefault(f"encode.{name}", []).append(c.thread / n * 1e6)
+        bridge._ros2 = None
+        bridge._zio = None
+        for mode in ("max", "paced"):
+            today, ros2 = out[f"{mode}.today"], out[f"{mode}.ros2"]
+            note = "process CPU / pose" + (", back to back" if mode == "max" else ", one pose per ms")
+            rep.figure(f"publish.today.{mode}.cpu_per_pose", today, "us", note=note + ": pose JSON + amr odom")
+            rep.figure(f"publish.ros2.{mode}.cpu_per_pose", ros2, "us", note=note + ": + odom, tf, joint_states")
+            rep.figure(f"publish.ros2_extra.{mode}.cpu_per_pose", [r - t for r, t in zip(ros2, today, strict=True)],
+                       "us", note="what the ROS 2 topics add")
+            rep.figure(f"ratio.{mode}.ros2_over_today", [r / t for r, t in zip(ros2, today, strict=True)], "x")
+        for name in ("odometry", "tf", "joint_states"):
+            rep.figure(f"encode.{name}", out[f"encode.{name}"], "us", note="CDR encode only (rosbags), thread CPU")
+        await asyncio.sleep(0.3)
+        counts = (await peer.ask("r"))["counts"]
+        rep.figure("check.received", sum(counts.values()), "samples",
+                   note=f"by the subscriber process, of {args.runs * 2 * n * (2 + 5)} puts")
+    finally:
+        if peer is not None:
+            await peer.close()
+        ros.close()
+        zio.close()
+        session.close()
+    rep.table("ros2: CPU per pose of the ROS 2 topics on top of today's publishing")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
