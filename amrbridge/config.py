@@ -47,6 +47,7 @@ from amrbridge.kinematics.drives import PRESETS, DriveType, Param
 from amrbridge.kinematics.model import Coupling, DriveModel, SteeringGroup
 from amrbridge.kinematics.wheels import Wheel, WheelType, beta_from_heading
 from amrbridge.odometry import Integration
+from amrbridge.ros2.config import Ros2Section, load_ros2
 from amrbridge.safety.config import Limits, Safety
 from amrbridge.schema import NAME, Checked, Invalid, above, angle, between, non_empty, off_or_between, spec
 from amrbridge.yamldoc import YamlDoc, load_yaml, parse_yaml
@@ -416,6 +417,7 @@ class Config:
     sim: SimSection
     limits: Limits = field(default_factory=Limits)
     safety: Safety = field(default_factory=Safety)
+    ros2: Ros2Section = field(default_factory=Ros2Section)
     source: str = "<embedded default>"
     raw: Mapping[str, Any] = field(default_factory=dict, repr=False)
 
@@ -441,11 +443,12 @@ class Config:
             "limits": schema.to_data(self.limits),
             "safety": schema.to_data(self.safety),
             "sim": schema.to_data(self.sim),
+            "ros2": schema.to_data(self.ros2),
         }
         return d
 
 
-SECTIONS = ("robot", "drive", "can", "protocol", "zenoh", "control", "limits", "safety", "sim")
+SECTIONS = ("robot", "drive", "can", "protocol", "zenoh", "control", "limits", "safety", "sim", "ros2")
 
 
 def section_classes() -> dict[str, type | None]:
@@ -456,7 +459,7 @@ def section_classes() -> dict[str, type | None]:
 
     return {"robot": RobotSection, "drive": None, "can": CanSection, "protocol": ProtocolSection,
             "zenoh": ZenohSettings, "control": ControlSection, "limits": Limits, "safety": Safety,
-            "sim": SimSection}
+            "sim": SimSection, "ros2": Ros2Section}
 
 _T = TypeVar("_T")
 
@@ -500,6 +503,7 @@ def config_from_doc(doc: YamlDoc) -> Config:
         sim=sim,
         limits=schema.build(Limits, data.get("limits"), "limits", doc),
         safety=schema.build(Safety, data.get("safety"), "safety", doc),
+        ros2=load_ros2(doc, data.get("ros2")),
         source=doc.source,
         raw=data,
     )

@@ -92,6 +92,15 @@ def value_strategy(path: str, row: schema.Row) -> st.SearchStrategy | None:
         "can.channel": NAMES,
         "control.frame_id": NAMES,
         "control.child_frame_id": NAMES,
+        "ros2.domain_id": st.integers(0, 232),
+        "ros2.namespace": st.sampled_from(["", "/r1", "/fleet/r_2"]),
+        "ros2.node_name": st.sampled_from(["amrbridge", "base_driver"]),
+        "ros2.odom_topic": st.sampled_from(["odom", "/r1/odom", "wheel_odom"]),
+        "ros2.tf_topic": st.sampled_from(["/tf", "tf"]),
+        "ros2.joint_states_topic": st.sampled_from(["joint_states", "/joint_states"]),
+        "ros2.cmd_vel_topic": st.sampled_from(["cmd_vel", "/nav/cmd_vel"]),
+        "ros2.pose_covariance_diagonal": st.lists(st.floats(0.0, 1e6), min_size=6, max_size=6),
+        "ros2.twist_covariance_diagonal": st.lists(st.floats(0.0, 1e6), min_size=6, max_size=6),
     }
     if path in special:
         return special[path]
@@ -168,7 +177,8 @@ TESTED = [(s, r, p) for s, r, p in CASES if value_strategy(p, r) is not None]
 
 def test_every_documented_section_and_key_has_a_round_trip_case():
     sections = {s.split(" ")[0] for s, _ in ROWS}
-    assert sections == {"robot", "drive", "can", "protocol", "zenoh", "control", "limits", "safety", "sim"}
+    assert sections == {"robot", "drive", "can", "protocol", "zenoh", "control", "limits", "safety", "sim",
+                        "ros2"}
     assert len(TESTED) > 130
     skipped = {p for s, r, p in CASES if value_strategy(p, r) is None}
     assert skipped == {"drive.type", "drive.wheels", "drive.steering_groups"}, skipped

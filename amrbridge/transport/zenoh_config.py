@@ -9,6 +9,11 @@ Loopback by default, never multicast unless asked::
       config_file: /etc/amrbridge/zenoh.json5   # optional, the user's own zenoh file
       key_prefix: amr/robot1            # optional; the service defaults to amr/<robot name>
 
+Router mode is what ROS 2 nodes with rmw_zenoh expect on ``tcp/localhost:7447`` (the embedded default runs
+the bridge as that router, so no ``rmw_zenohd`` is needed): a router must listen somewhere. Where an
+``rmw_zenohd`` already runs, the bridge is a peer that connects to it (``config/ros2_rmw_zenohd.yaml``); a
+router that cannot bind its port says so.
+
 How :func:`build_config` merges a user file with the YAML:
 
 * ``mode``, ``listen`` and ``connect`` from the YAML override the file when the YAML names them.
@@ -124,6 +129,9 @@ class ZenohSettings(Checked):
         if self.mode == "client" and not self.connect and self.config_file is None:
             raise Invalid("client mode needs at least one connect endpoint (multicast scouting is off)",
                           path="connect")
+        if self.mode == "router" and not self.listen and self.config_file is None:
+            raise Invalid("router mode needs at least one listen endpoint (ROS 2 nodes look for their router "
+                          "on tcp/localhost:7447)", path="listen")
 
     @classmethod
     def from_mapping(cls, m: Mapping[str, Any] | None, path: str = "zenoh", *,
@@ -317,6 +325,11 @@ def open_session(settings: ZenohSettings | zenoh.Config) -> zenoh.Session:
         return zenoh.open(config)
     except zenoh.ZError as err:
         where = f"mode={mode} listen={listen} connect={connect}"
-        exc = LinkError(f"cannot open zenoh session ({where}): {err}")
+        hint = ""
+        if "Address already in use" in str(err):
+            hint = (" — another process listens there already; if it is a Zenoh router (rmw_zenohd), connect to "
+                    "it instead: zenoh: {mode: peer, connect: [tcp/127.0.0.1:7447], listen: [tcp/127.0.0.1:0]} "
+                    "(config/ros2_rmw_zenohd.yaml)")
+        exc = LinkError(f"cannot open zenoh session ({where}): {err}{hint}")
         exc.endpoints = {"listen": listen, "connect": connect}  # type: ignore[attr-defined]
         raise exc from err
