@@ -1,6 +1,7 @@
-"""Generate the three DBC profiles in this folder: ``python dbc/gen_dbc.py``.
+"""Generate the three DBC profiles shipped in ``amrbridge/data/dbc/``: ``python dbc/gen_dbc.py``.
 
-The files are committed; this script only exists because each profile repeats the same messages for many
+The files are committed (inside the package, so an installed amrbridge finds them through
+importlib.resources); this script only exists because each profile repeats the same messages for many
 node ids and hand-editing 1000 near-identical lines drifts. ``tests/test_dbc_profiles.py`` checks that the
 committed files equal this script's output, so edit here and regenerate.
 
@@ -16,7 +17,7 @@ from dataclasses import dataclass, field
 from decimal import Decimal
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
+OUT = Path(__file__).resolve().parents[1] / "amrbridge" / "data" / "dbc"
 EXTENDED = 0x80000000  # DBC marks a 29-bit frame by setting bit 31 of the BO_ id
 
 
@@ -342,8 +343,8 @@ GENERATORS = {"amr_drive.dbc": amr_drive, "odrive_cansimple.dbc": odrive, "vesc.
 
 def main(argv: list[str]) -> int:
     for name, gen in GENERATORS.items():
-        (HERE / name).write_text(gen(), encoding="ascii", newline="\n")
-        print(f"wrote {HERE / name}")
+        (OUT / name).write_text(gen(), encoding="ascii", newline="\n")
+        print(f"wrote {OUT / name}")
     return 0
 
 

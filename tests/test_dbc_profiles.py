@@ -1,4 +1,4 @@
-"""The three DBC profiles in dbc/: strict loading, published vectors, id plan, units, cycle times."""
+"""The DBC profiles shipped in amrbridge/data/dbc/: strict loading, published vectors, id plan, units, cycle times."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import pytest
 from amrbridge.can import ProtocolSpec, WheelLink, compile_protocol
 from amrbridge.can.fastdecode import crc8_sae_j1850, make_crc8_sae_j1850
 
-DBC_DIR = Path(__file__).resolve().parents[1] / "dbc"
+DBC_DIR = Path(__file__).resolve().parents[1] / "amrbridge" / "data" / "dbc"
 FILES = ("amr_drive.dbc", "odrive_cansimple.dbc", "vesc.dbc")
 
 
@@ -40,7 +40,7 @@ def test_loads_strictly(dbs, name):
 
 
 def test_committed_files_match_the_generator(monkeypatch):
-    spec = importlib.util.spec_from_file_location("gen_dbc", DBC_DIR / "gen_dbc.py")
+    spec = importlib.util.spec_from_file_location("gen_dbc", DBC_DIR.parents[2] / "dbc" / "gen_dbc.py")
     gen = importlib.util.module_from_spec(spec)
     monkeypatch.setitem(sys.modules, "gen_dbc", gen)  # dataclasses look their module up
     spec.loader.exec_module(gen)

@@ -28,7 +28,7 @@ from amrbridge.can.fastdecode import compile_decoder, crc8_sae_j1850
 from amrbridge.errors import ConfigError, ProtocolError
 
 TAU = 2 * math.pi
-DBC_DIR = Path(__file__).resolve().parents[1] / "dbc"
+DBC_DIR = Path(__file__).resolve().parents[1] / "amrbridge" / "data" / "dbc"
 SETTINGS = settings(max_examples=300, deadline=None,
                     suppress_health_check=[HealthCheck.function_scoped_fixture])
 

@@ -4,7 +4,8 @@
 
     protocol:
       profile: amr_drive          # amr_drive | odrive | vesc | custom
-      dbc: null                   # required for custom; a relative path is relative to the YAML file
+      dbc: null                   # required for custom; a relative path is relative to the YAML file,
+                                  # amrbridge:NAME.dbc a DBC shipped with amrbridge
       wheels:                     # every drive wheel, by name (default: node ids 1..n in wheel order)
         left:  {node_id: 1, gear_ratio: 1.0, invert: false, ticks_per_rev: 4096}
         right: {node_id: 2, invert: true}
@@ -16,6 +17,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from amrbridge import resources
 from amrbridge.can.protocol import ProtocolSpec, WheelLink
 from amrbridge.errors import ConfigError
 from amrbridge.kinematics.model import DriveModel
@@ -54,7 +56,7 @@ def protocol_spec_from_mapping(m: Mapping[str, Any] | None, model: DriveModel, *
     dbc = m.get("dbc")
     if dbc is not None:
         dbc = str(_check(dbc, str, "protocol.dbc"))
-        if base_dir is not None and not Path(dbc).is_absolute():
+        if base_dir is not None and not Path(dbc).is_absolute() and not resources.is_shipped(dbc):
             dbc = str(base_dir / dbc)
     elif profile == "custom":
         raise ConfigError("required for profile custom", path="protocol.dbc")

@@ -32,6 +32,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from amrbridge import resources
 from amrbridge.errors import ConfigError
 
 __all__ = [
@@ -198,7 +199,7 @@ class WheelLink:
 
 @dataclass(frozen=True)
 class Profile:
-    """A named DBC profile: its file in ``dbc/``, its node ids and its per-node default mapping."""
+    """A named DBC profile: its shipped DBC file, its node ids and its per-node default mapping."""
 
     name: str
     dbc_file: str | None
@@ -260,19 +261,15 @@ PROFILES: Mapping[str, Profile] = MappingProxyType({
     "custom": Profile("custom", None, None, None),
 })
 
-_DBC_DIRS = (Path(__file__).resolve().parents[2] / "dbc", Path(__file__).resolve().parents[1] / "data")
-
 
 def dbc_path(spec: ProtocolSpec) -> Path:
-    """The DBC file of ``spec``: ``spec.dbc`` if given, else the profile's file in the repo's ``dbc/``."""
+    """The DBC file of ``spec``: ``spec.dbc`` if given (a path, or ``amrbridge:NAME`` for a shipped DBC), else
+    the profile's file shipped in ``amrbridge/data/dbc/``."""
     if spec.dbc is not None:
-        return Path(spec.dbc)
+        return resources.resolve_dbc(spec.dbc)
     name = PROFILES[spec.profile].dbc_file
     assert name is not None
-    for folder in _DBC_DIRS:
-        if (folder / name).is_file():
-            return folder / name
-    return _DBC_DIRS[0] / name
+    return resources.dbc_file(name)
 
 
 @dataclass(frozen=True)
