@@ -2,36 +2,43 @@
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
-STAMP  := $(VENV)/.installed
+# `make run` installs what running needs; `make test` (and lint, bench) adds the test extras on top.
+RUN_STAMP  := $(VENV)/.installed-run
+TEST_STAMP := $(VENV)/.installed-test
 
 .PHONY: run test test-host test-vcan lint bench clean venv
 
-venv: $(STAMP)
+venv: $(TEST_STAMP)
 
-$(STAMP): pyproject.toml
+$(RUN_STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e .
+	touch $@
+
+$(TEST_STAMP): $(RUN_STAMP)
 	$(BIN)/python -m pip install --quiet -e '.[test]'
-	touch $(STAMP)
+	touch $@
 
 ## run: the embedded default (virtual CAN bus, built-in firmware simulator, Zenoh peer on 127.0.0.1:7447)
-run: $(STAMP)
+run: $(RUN_STAMP)
 	$(BIN)/amrbridge run
 
-## test: the whole suite — host tests, then the vcan tests (directly, or inside a small qemu VM)
+## test: the whole suite — host tests (a wheel installed into a fresh venv among them), then the vcan tests
+## (directly, or inside a small qemu VM)
 test: test-host test-vcan
 
-test-host: $(STAMP)
+test-host: $(TEST_STAMP)
 	$(BIN)/python -m pytest -m "not vcan" -q
 
-test-vcan: $(STAMP)
+test-vcan: $(TEST_STAMP)
 	$(BIN)/python tests/vm/run_vcan_tests.py
 
-lint: $(STAMP)
+lint: $(TEST_STAMP)
 	$(BIN)/ruff check amrbridge tests benchmarks
 
-bench: $(STAMP)
+bench: $(TEST_STAMP)
 	$(BIN)/python benchmarks/run_all.py
 
 clean:
-	rm -rf $(VENV) .cache build *.egg-info .pytest_cache .hypothesis
+	rm -rf $(VENV) .cache build dist *.egg-info .pytest_cache .hypothesis .mypy_cache

@@ -36,7 +36,8 @@ def _path(res: Traversable) -> Path:
 
 def shipped_dbcs() -> tuple[str, ...]:
     """The file names of the shipped DBCs, sorted (``amr_drive.dbc``, ...)."""
-    return tuple(sorted(f.name for f in (_data() / "dbc").iterdir() if f.name.endswith(".dbc")))
+    folder = _data() / "dbc"
+    return tuple(sorted(f.name for f in folder.iterdir() if f.name.endswith(".dbc"))) if folder.is_dir() else ()
 
 
 def dbc_file(name: str) -> Path:
