@@ -34,8 +34,10 @@ test-host: $(TEST_STAMP)
 test-vcan: $(TEST_STAMP)
 	$(BIN)/python tests/vm/run_vcan_tests.py
 
+## lint: ruff (private access included) and mypy on amrbridge/ (configured in pyproject.toml)
 lint: $(TEST_STAMP)
 	$(BIN)/ruff check amrbridge tests benchmarks
+	$(BIN)/mypy
 
 bench: $(TEST_STAMP)
 	$(BIN)/python benchmarks/run_all.py

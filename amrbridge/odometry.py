@@ -176,9 +176,9 @@ def integrate_many(
     if bad.size:
         i, j = bad[0]
         raise ValueError(f"twists[{i}, {j}] must be finite, got {tw[i, j]!r}")
-    bad = np.flatnonzero(~((dt > 0.0) & np.isfinite(dt)))
-    if bad.size:
-        raise ValueError(f"dts[{bad[0]}] must be a finite duration > 0 s, got {dt[bad[0]]!r}")
+    bad_dt = np.flatnonzero(~((dt > 0.0) & np.isfinite(dt)))
+    if bad_dt.size:
+        raise ValueError(f"dts[{bad_dt[0]}] must be a finite duration > 0 s, got {dt[bad_dt[0]]!r}")
 
     vx, vy, wz = tw[:, 0], tw[:, 1], tw[:, 2]
     dth = wz * dt
@@ -280,6 +280,13 @@ class EncoderCounter:
     """
 
     __slots__ = ("_bits", "_hi", "_last", "_lo", "_rad_per_tick", "_signed", "_ticks_per_rev")
+    _ticks_per_rev: float
+    _rad_per_tick: float
+    _bits: int
+    _signed: bool
+    _lo: int
+    _hi: int
+    _last: int | None
 
     def __init__(self, ticks_per_rev: float, bits: int = 32, *, signed: bool = False) -> None:
         """Args:
@@ -303,7 +310,7 @@ class EncoderCounter:
         self._signed = signed
         self._lo = -(1 << (bits - 1)) if signed else 0
         self._hi = (1 << (bits - 1)) - 1 if signed else (1 << bits) - 1
-        self._last: int | None = None
+        self._last = None
 
     @property
     def bits(self) -> int:
@@ -374,7 +381,7 @@ def _require_dt(dt: float) -> None:
 
 
 def _per_wheel(value: float | Sequence[float], n: int, name: str) -> tuple[float, ...]:
-    vals = (value,) * n if isinstance(value, numbers.Real) else tuple(value)
+    vals = (float(value),) * n if isinstance(value, (float, int, numbers.Real)) else tuple(value)
     if len(vals) != n:
         raise ValueError(f"{name} must be one number or {n} numbers, got {len(vals)}")
     return vals

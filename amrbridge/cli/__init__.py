@@ -6,6 +6,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from amrbridge.errors import AmrBridgeError
 
@@ -27,7 +28,7 @@ class UsageError(Exception):
 
 
 class Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one clear line instead of argparse's usage dump
+    def error(self, message: str) -> NoReturn:  # one clear line instead of argparse's usage dump
         raise UsageError(f"{self.prog}: {message}")
 
 
@@ -36,7 +37,7 @@ def build_parser() -> Parser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
-        p.set_defaults(_module=module)
+        p.set_defaults(cli_module=module)
         importlib.import_module(f"amrbridge.cli.{module}").add_arguments(p)
     return parser
 
@@ -45,7 +46,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         args = build_parser().parse_args(argv)
-        module = importlib.import_module(f"amrbridge.cli.{args._module}")
+        module = importlib.import_module(f"amrbridge.cli.{args.cli_module}")
         return int(module.main(args) or 0)
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)

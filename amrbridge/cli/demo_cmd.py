@@ -16,6 +16,7 @@ import json
 import math
 import sys
 import uuid
+from typing import Any
 
 from amrbridge.cli.common import positive_float
 from amrbridge.kinematics.drives import DriveType
@@ -92,7 +93,7 @@ async def run_demo(args: argparse.Namespace) -> dict:
     model = cfg.drive.model
     path_odom: list[tuple[float, float]] = []
     path_truth: list[tuple[float, float]] = []
-    report = []
+    report: list[dict[str, Any]] = []
     async with Bridge(cfg, simulate=True) as bridge:
         runner = asyncio.create_task(bridge.run())
         session = await asyncio.to_thread(zenoh.open, loopback_config("client", connect=[f"tcp/127.0.0.1:{port}"]))

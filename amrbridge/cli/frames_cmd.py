@@ -94,7 +94,7 @@ def main(args: argparse.Namespace) -> int:
         twist[np.abs(twist) < 1e-12] = 0.0  # no -0.0 / 1e-17 noise from the projector
         print("projected twist: " + json.dumps({"vx": float(twist[0]), "vy": float(twist[1]),
                                                 "wz": float(twist[2])}), file=sys.stderr)
-    current = np.zeros(len(steerable)) if args.steering is None else np.asarray(args.steering, dtype=float)
+    current = [0.0] * len(steerable) if args.steering is None else [float(h) for h in args.steering]
     inv = model.inverse(twist, current)
     protocol = compile_protocol(cfg.protocol)
     steer_slot = {name: k for k, name in enumerate(w.name for w in steerable)}

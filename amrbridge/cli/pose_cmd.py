@@ -256,7 +256,8 @@ async def _once(args: argparse.Namespace) -> int:
             out.keep(out.session.declare_subscriber(key, to_loop(loop, on_pose)))
             stopped = asyncio.ensure_future(stop.wait())
             try:
-                await asyncio.wait({first, stopped}, timeout=max(0.0, deadline - loop.time()),
+                waiters: set[asyncio.Future[Any]] = {first, stopped}
+                await asyncio.wait(waiters, timeout=max(0.0, deadline - loop.time()),
                                    return_when=asyncio.FIRST_COMPLETED)
             finally:
                 stopped.cancel()

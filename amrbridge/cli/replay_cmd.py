@@ -142,6 +142,8 @@ def _position_probe(reader):
     readers are ahead of the parser by one buffer at most: plenty for a progress bar. It asks the file
     descriptor, since ``tell()`` is disabled on a text file during iteration."""
     f = getattr(reader, "file", None)
+    if f is None:
+        return lambda: None
     try:
         fd = f.fileno()  # a gzip file gives its compressed file's descriptor: still a fraction of st_size
     except (AttributeError, OSError, ValueError):
