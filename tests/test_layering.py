@@ -15,12 +15,16 @@ package, the chain of modules whose import pulled it in. What counts:
 A package's ``__init__`` runs before any of its modules, so an eager re-export of the compiler there puts
 cantools into every sibling module; a lazy ``__getattr__`` (as ``amrbridge/__init__.py`` does) avoids it.
 
+Private names stay in their package: ruff's SLF001 catches ``obj._name``, but no ruff rule sees a first-party
+``from amrbridge.x import _name``; ``test_no_module_imports_another_packages_private_names`` does.
+
 New files under the globs are covered automatically. ``KNOWN`` lists today's violations (being removed by
 the issue-9 refactor) as strict xfails: when a module is fixed its entry must go.
 """
 
 from __future__ import annotations
 
+import ast
 import json
 import subprocess
 import sys
@@ -153,3 +157,47 @@ def test_the_spy_sees_a_violation():
     assert violations("amrbridge/can/protocol.py", {"cantools": ["amrbridge.can.protocol", "cantools"],
                                                     "can": ["amrbridge.can.protocol", "cantools", "can"]}) == []
     assert violations("amrbridge/can/protocol.py", {"zenoh": ["amrbridge.can.protocol", "zenoh"]})
+
+
+#: file → the private names it imports from another package today (issue-9 refactor). Exact: a new one fails,
+#: and so does an entry that is no longer true.
+KNOWN_PRIVATE_IMPORTS: dict[str, set[str]] = {
+    "amrbridge/replay_fast.py": {"amrbridge.can.fastdecode._J1850", "amrbridge.can.fastdecode._Bits",
+                                 "amrbridge.can.fastdecode._Field", "amrbridge.can.fastdecode._layout",
+                                 "amrbridge.can.fastdecode._needs_check", "amrbridge.can.fastdecode._scaling",
+                                 "amrbridge.can.protocol._CHECKED"},
+    "amrbridge/cli/zenoh_client.py": {"amrbridge.transport.zenoh_config._check_key_prefix"},
+}
+
+
+def private_imports(path: Path) -> set[str]:
+    """``from pkg.mod import _name`` in ``path`` where ``pkg`` is not the package ``path`` belongs to."""
+    rel = path.relative_to(ROOT).with_suffix("")
+    own = ".".join(rel.parts[:-1])
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            # a package's own __init__ re-exporting its modules' private names is that package's business
+            home = node.module if (ROOT / node.module.replace(".", "/") / "__init__.py").is_file() \
+                else node.module.rpartition(".")[0]
+            for alias in node.names:
+                if alias.name.startswith("_") and not alias.name.startswith("__") and home != own:
+                    out.add(f"{node.module}.{alias.name}")
+    return out
+
+
+def test_no_module_imports_another_packages_private_names():
+    found = {}
+    for path in sorted([*ROOT.glob("amrbridge/**/*.py"), *ROOT.glob("benchmarks/**/*.py")]):
+        if names := private_imports(path):
+            found[path.relative_to(ROOT).as_posix()] = names
+    assert found == KNOWN_PRIVATE_IMPORTS
+
+
+def test_the_private_import_check_sees_one(tmp_path, monkeypatch):
+    pkg = tmp_path / "amrbridge" / "sub"
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("from amrbridge.sub.b import _mine\nfrom amrbridge.other import _theirs, public\n")
+    monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
+    assert private_imports(pkg / "a.py") == {"amrbridge.other._theirs"}
