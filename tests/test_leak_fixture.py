@@ -81,26 +81,29 @@ def test_the_leak_fixture(pytester):
 @pytest.mark.leaks("issue 9: the bridge's reconnect task lives outside its supervised tasks; when the bus fails, "
                    "the first retry fails too and the bridge is left during the backoff, the retry opens a new bus "
                    "and reader after shutdown (the service rewrite fixes it; then drop this marker)")
-async def test_leaving_the_bridge_while_it_reconnects_leaves_no_reader(monkeypatch):
-    """The issue's reproduction, three times in a row (it leaks in about a third of the runs here)."""
+@pytest.mark.parametrize("run", range(3))
+async def test_leaving_the_bridge_while_it_reconnects_leaves_no_reader(monkeypatch, run):
+    """The issue's reproduction (it leaks in about a third of the runs here); one bridge per test, so that a
+    leaked retry of one run cannot reach into the next."""
     real_open = bridge_module.open_bus_from_section
     buses: list = []
-    failing = False
+    link = {"failing": False, "refused": 0}  # refused: retries refused while failing
 
     def flaky_open(*args, **kwargs):
-        if failing:
+        if link["failing"]:
+            link["refused"] += 1
             raise LinkError("the bus is still gone (test)")
         buses.append(real_open(*args, **kwargs))
         return buses[-1]
 
     monkeypatch.setattr(bridge_module, "open_bus_from_section", flaky_open)
-    for _ in range(3):
-        async with Bridge(test_config(), simulate=True) as bridge:
-            runner = asyncio.create_task(bridge.run())
-            assert await asyncio.to_thread(wait_until, lambda: bridge.state is State.RUNNING)
-            failing = True
-            buses[-1].shutdown()  # the bus goes away under the reader
-            assert await asyncio.to_thread(wait_until, lambda: "still gone" in (bridge.last_error or ""))
-            failing = False
-            bridge.stop()
-            await runner
+    async with Bridge(test_config(), simulate=True) as bridge:
+        runner = asyncio.create_task(bridge.run())
+        assert await asyncio.to_thread(wait_until, lambda: bridge.state is State.RUNNING)
+        assert len(buses) == 1
+        link["failing"] = True
+        buses[0].shutdown()  # the bus goes away under the reader
+        assert await asyncio.to_thread(wait_until, lambda: link["refused"] > 0)  # the first retry failed
+        link["failing"] = False
+        bridge.stop()
+        await runner
