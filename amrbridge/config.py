@@ -490,7 +490,7 @@ def config_from_doc(doc: YamlDoc) -> Config:
     can = schema.build(CanSection, data.get("can"), "can", doc)
     _at(doc, "can", lambda: check_can(can))
     section = schema.build(ProtocolSection, data.get("protocol"), "protocol", doc)
-    protocol = _at(doc, "protocol", lambda: protocol_spec(section, drive.model))
+    protocol = _at(doc, "protocol", lambda: protocol_spec(section, drive.model, doc.base_dir))
     sim = schema.build(SimSection, data.get("sim"), "sim", doc)
     _at(doc, "sim", lambda: check_sim(sim, drive.model))
     return Config(

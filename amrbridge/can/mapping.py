@@ -4,7 +4,8 @@
 
     protocol:
       profile: amr_drive          # amr_drive | odrive | vesc | custom
-      dbc: null                   # required for custom; a relative path is relative to the YAML file
+      dbc: null                   # required for custom; a relative path is relative to the YAML file,
+                                  # amrbridge:NAME.dbc a DBC shipped with amrbridge
       wheels:                     # every drive wheel, by name (default: node ids 1..n in wheel order)
         left:  {node_id: 1, gear_ratio: 1.0, invert: false, ticks_per_rev: 4096}
         right: {node_id: 2, invert: true}
@@ -20,6 +21,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from amrbridge import resources
 from amrbridge.can.profiles import PROFILES as _PROFILES
 from amrbridge.can.profiles import ProtocolSpec, WheelLink
 from amrbridge.kinematics.model import DriveModel
@@ -37,8 +39,8 @@ class ProtocolSection(Checked):
 
     profile: str = spec("amr_drive", rule=one_of(*PROFILES),
                         doc="DBC profile: amr_drive (the reference protocol), odrive (CANSimple), vesc, or custom")
-    dbc: Path | None = spec(None, doc="DBC file; required for custom, else the profile's own; relative to "
-                                      "the YAML file")
+    dbc: str | None = spec(None, doc="DBC file; required for custom, else the profile's own; a path relative to "
+                                     "the YAML file, or amrbridge:NAME.dbc for a DBC shipped with amrbridge")
     wheels: Mapping[str, WheelLink] | None = spec(
         None, doc="every drive wheel by name → its link; null = node ids 1..n (ODrive 0..n−1) in wheel order")
 
@@ -53,8 +55,15 @@ class ProtocolSection(Checked):
 _INDEX = re.compile(r"^wheels\[(\d+)\]")
 
 
-def protocol_spec(section: ProtocolSection, model: DriveModel) -> ProtocolSpec:
-    """The protocol of this drive. Raises Invalid with a path relative to ``protocol`` (``wheels.left.node_id``)."""
+def protocol_spec(section: ProtocolSection, model: DriveModel, base_dir: Path | None = None) -> ProtocolSpec:
+    """The protocol of this drive. Raises Invalid with a path relative to ``protocol`` (``wheels.left.node_id``).
+    A relative ``dbc`` path is taken relative to ``base_dir`` (the YAML file's folder); ``amrbridge:NAME`` is
+    a shipped DBC (amrbridge/resources.py)."""
+    dbc = section.dbc
+    if dbc is not None:
+        dbc = str(Path(dbc).expanduser()) if not resources.is_shipped(dbc) else dbc
+        if base_dir is not None and not resources.is_shipped(dbc) and not Path(dbc).is_absolute():
+            dbc = str(Path(base_dir) / dbc)
     steerable = {w.name for w in model.wheels if w.type is WheelType.STEERABLE}
     links = section.wheels
     if links is None:
@@ -81,7 +90,7 @@ def protocol_spec(section: ProtocolSection, model: DriveModel) -> ProtocolSpec:
             changes["ticks_per_rev"] = DEFAULT_TICKS_PER_REV
         ordered.append(replace(link, **changes) if changes else link)
     try:
-        return ProtocolSpec(profile=section.profile, dbc=None if section.dbc is None else str(section.dbc),
+        return ProtocolSpec(profile=section.profile, dbc=dbc,
                             wheels=tuple(ordered))
     except Invalid as exc:  # ProtocolSpec names wheels by index; the YAML by name
         if section.wheels is None and exc.path and exc.path.endswith(".node_id"):
