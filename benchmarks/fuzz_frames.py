@@ -59,18 +59,18 @@ def main() -> int:
         if len(batch) == args.batch:
             t = time.perf_counter()
             try:
-                bridge._on_frames(batch)
+                bridge.core.on_frames(batch, 0.0)
             except Exception as exc:  # the point of the exercise: count anything that escapes
                 crashes += 1
                 print(f"crash: {type(exc).__name__}: {exc}", file=sys.stderr)
             t_handle += time.perf_counter() - t
             batch = []
     if batch:
-        bridge._on_frames(batch)
+        bridge.core.on_frames(batch, 0.0)
     c = bridge.counters
     out = {"benchmark": "fuzz_frames", "config": Path(args.config).name, "frames": args.frames,
            "received": c.frames, "decoded": c.feedback, "rejected": dict(sorted(c.bad_frames.items())),
-           "error_frames": c.error_frames, "setpoints_caused": c.setpoint_frames + int(bridge._commanded.any()),
+           "error_frames": c.error_frames, "setpoints_caused": c.setpoint_frames + int(any(bridge.core.commanded)),
            "crashes": crashes, "handler_frames_per_s": round(c.frames / t_handle) if t_handle else None}
     print(json.dumps(out))
     return 1 if out["crashes"] or out["setpoints_caused"] else 0

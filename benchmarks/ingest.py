@@ -219,9 +219,7 @@ class Bench:
         raise TimeoutError(f"the subscriber never saw a pose: {counts}")
 
     def _reset(self) -> None:
-        b = self.bridge
-        b._checker.reset()
-        b.estimator.rebaseline()
+        self.bridge.core.feedback.rebaseline()
         self.naive.reset()
 
     async def _one(self, variant: str, mode: str) -> dict[str, float]:
@@ -386,7 +384,7 @@ def step_costs(bridge, est, steps, m: int, integration) -> dict[str, float]:
     from amrbridge.odometry import integrate
     from amrbridge.safety import residual_check
 
-    model, zio, odom = bridge.model, bridge._zio, bridge._odom_encoder
+    model, zio, odom = bridge.model, bridge.publisher.zio, bridge.publisher.odom
     last = steps[-1]
     speeds = last.wheel_speeds
     steer = model.default_steering() if model.steer_indices else None
@@ -396,7 +394,7 @@ def step_costs(bridge, est, steps, m: int, integration) -> dict[str, float]:
         "step_record": timeit(lambda: type(last)(stamp=1.0, seq=1, pose=est.pose, twist=est.twist, dt=1e-3,
                                                  residual=0.0, wheel_residuals=speeds, wheel_speeds=speeds), m),
         "residual_check": timeit(lambda: residual_check(model, speeds, steer, 0.0, 0.05), m),
-        "slip_checks": timeit(lambda: bridge._slip_checks(last), m),
+        "slip_checks": timeit(lambda: bridge.core.check_residual(last, 1.0), m),
         "pose_json": timeit(lambda: messages.encode_pose_json(1.0, 1, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6), m),
         "odom_cdr": timeit(lambda: odom.encode(1.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6), m),
     }
@@ -453,8 +451,7 @@ async def breakdown(cfg_name: str, args, rep: Reporter) -> None:
             for key, us in per_step.items():
                 r[f"step.{key}"] = us
             # the whole bridge path on the same frames (the loop thread's time)
-            bridge._checker.reset()
-            bridge.estimator.rebaseline()
+            bridge.core.feedback.rebaseline()
             t = time.perf_counter()
             for bt in common.batches(frames, args.batch):
                 bridge._on_frames(bt)
@@ -463,8 +460,7 @@ async def breakdown(cfg_name: str, args, rep: Reporter) -> None:
                 results.setdefault(key, []).append(v)
             await asyncio.sleep(0.05)
         # cProfile of _on_frames
-        bridge._checker.reset()
-        bridge.estimator.rebaseline()
+        bridge.core.feedback.rebaseline()
         prof = cProfile.Profile()
         prof.enable()
         for bt in common.batches(frames, args.batch):
@@ -502,13 +498,13 @@ def core(names: list[str], args, rep: Reporter) -> None:
         frames = common.flatten(FeedbackSource(cfg, rate=1000.0).sets(args.core_sets))
         batches = common.batches(frames, args.batch)
         bridge = Bridge(cfg)
-        fused = bridge._fused
+        feedback = bridge.core.feedback
+        fused = feedback._fused
         runs: dict[str, list[float]] = {"fused": [], "generic": []}
         for _ in range(args.runs):
             for variant in runs:
-                bridge._fused = fused if variant == "fused" else {}
-                bridge._checker.reset()
-                bridge.estimator.rebaseline()
+                feedback._fused = fused if variant == "fused" else {}
+                feedback.rebaseline()
                 gc.collect()
                 t = time.thread_time()
                 for b in batches:

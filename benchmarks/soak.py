@@ -133,7 +133,7 @@ async def amain(args) -> None:
                     now = time.monotonic()
                     if now >= next_sample:
                         rss.append((now - t0, common.rss_kib()))
-                        q = getattr(bridge._bus, "queue", None)
+                        q = getattr(bridge.bus, "queue", None)
                         if q is not None:
                             backlog_max = max(backlog_max, q.qsize())
                         next_sample += args.rss_interval

@@ -1,5 +1,5 @@
-"""The control loop: a fresh cmd_vel is acted on at once, not at the next tick (``control.immediate_commands``),
-and slip check 4 runs on the tick.
+"""The control loop: a fresh cmd_vel is acted on at once, not at the next tick (``control.immediate_commands``).
+(That slip check 4 runs on the tick: tests/test_core_slip.py, on the core with a fake clock.)
 
 The control rate is set to 0.5 Hz (a tick every 2 s) so "at once" and "at the next tick" are seconds apart:
 the bounds below hold on a loaded machine. The setpoint frames are watched on the bus by a second
@@ -95,7 +95,7 @@ async def just_after_a_tick(watch: Watch) -> float:
 async def test_fresh_command_goes_out_at_once_and_a_burst_waits_for_the_tick():
     port = free_port()
     async with running(slow_config(port), port) as (bridge, watch, client):
-        assert bridge._immediate
+        assert bridge.core.immediate_commands
         tick = await just_after_a_tick(watch)
         t_put = time.monotonic()
         client.cmd.put(json.dumps({"vx": 0.2, "vy": 0.0, "wz": 0.0}))
@@ -124,7 +124,7 @@ async def test_without_immediate_commands_the_command_waits_for_the_tick(why):
         cfg = dataclasses.replace(cfg, limits=dataclasses.replace(
             cfg.limits, linear=dataclasses.replace(cfg.limits.linear, x=x)))
     async with running(cfg, port) as (bridge, watch, client):
-        assert not bridge._immediate
+        assert not bridge.core.immediate_commands
         await just_after_a_tick(watch)
         t_put = time.monotonic()
         client.cmd.put(json.dumps({"vx": 0.2, "vy": 0.0, "wz": 0.0}))
@@ -143,7 +143,7 @@ async def test_an_early_step_and_the_tick_after_share_the_acceleration_budget():
         cfg.limits.linear, x=AxisLimits(max_acceleration=a))))
     r = cfg.drive.model.wheels[0].radius
     async with running(cfg, port) as (bridge, watch, client):
-        assert bridge._immediate
+        assert bridge.core.immediate_commands
         tick = await just_after_a_tick(watch)
         t_put = time.monotonic()
         client.cmd.put(json.dumps({"vx": 0.4, "vy": 0.0, "wz": 0.0}))
@@ -157,24 +157,3 @@ async def test_an_early_step_and_the_tick_after_share_the_acceleration_budget():
         assert speed_early < speed_next
         assert speed_next * r == pytest.approx(0.4, abs=1e-3)  # ~2 s after the early step: ramp done
 
-
-def test_tracking_check_runs_on_the_tick_only_when_odometry_moved_on():
-    # check 4 on the control tick: stale speeds after a feedback loss must not look like a stall
-    bridge = Bridge(test_config())  # never entered: no bus, no Zenoh
-    window = bridge.config.safety.tracking.window
-    for w in bridge.estimator.wheels:
-        w.velocity = 0.0
-    bridge._tracking_check(0.0)  # no step yet: nothing to compare
-    bridge.counters.poses = 1
-    bridge._tracking_check(0.0)  # starts from the measured speeds
-    bridge._commanded_list = [5.0, 5.0]  # commanded; the wheels stay at 0 (stalled)
-    t = 0.0
-    while t < 3 * window:  # feedback lost: no odometry step, so no verdict
-        t += 0.02
-        bridge._tracking_check(t)
-    assert "tracking" not in bridge.flags
-    while t < 6 * window and "tracking" not in bridge.flags:  # steps again: the stall is seen
-        t += 0.02
-        bridge.counters.poses += 1
-        bridge._tracking_check(t)
-    assert bridge.flags["tracking"].wheel in bridge.model.wheel_names

@@ -221,15 +221,17 @@ async def test_estop_frames_carry_a_moving_rolling_counter_and_a_valid_crc(port)
         watch = can.Bus(interface="virtual", channel=cfg.can.channel,
                         can_filters=[{"can_id": estop_id, "can_mask": 0x7FF, "extended": False}])
         runner = asyncio.create_task(bridge.run())
+        client = await asyncio.to_thread(Client, port, cfg.key_prefix)
         try:
             await wait_for(lambda: bridge.state is State.RUNNING, 15, "running")
-            bridge._on_estop_sample(b"stop", "text/plain", False)
+            client.estop.put(b"stop")
             frames: list[can.Message] = []
             while len(frames) < 20:  # the e-stop frame goes out every control period while active
                 m = await asyncio.to_thread(watch.recv, 5.0)
                 assert m is not None, "no ESTOP frame within 5 s"
                 frames.append(m)
         finally:
+            await asyncio.to_thread(client.close)
             watch.shutdown()
             bridge.stop()
             await runner

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import json
+import time
 
 import can
 import numpy as np
@@ -77,7 +78,7 @@ async def test_tracking_stop_action_zeroes_the_setpoints():
             drive = asyncio.create_task(command(bridge, port, (0.3, 0.0, 0.0), 2.5))
             await wait_for(lambda: "tracking" in bridge.flags, 10, "slip check 4")
             assert bridge.flags["tracking"].wheel == "right"
-            await wait_for(lambda: not bridge._commanded.any(), 5, "zero setpoints (action stop)")
+            await wait_for(lambda: not any(bridge.core.commanded), 5, "zero setpoints (action stop)")
             await drive
         finally:
             bridge.stop()
@@ -92,7 +93,7 @@ async def test_heartbeat_loss_is_a_fault_with_zero_setpoints():
         try:
             await wait_for(lambda: bridge.state is State.FAULT, 10, "fault")
             assert any(k.startswith("heartbeat:") for k in bridge.fault_reasons)
-            assert not bridge._commanded.any()
+            assert not any(bridge.core.commanded)
         finally:
             bridge.stop()
             await runner
@@ -123,14 +124,15 @@ async def test_error_frames_are_counted_and_a_failed_bus_is_reopened():
         try:
             await wait_for(lambda: bridge.state is State.RUNNING, 15, "running")
             # SocketCAN delivers error frames past the id filters (python-can sets CAN_RAW_ERR_FILTER); the
-            # virtual bus filters them in software, so hand one to the reader's callback directly
-            bridge._on_frames([can.Message(is_error_frame=True, arbitration_id=0x20000004, data=bytes(8))])
+            # virtual bus filters them in software, so hand one to the core directly, as the reader would
+            bridge.core.on_frames([can.Message(is_error_frame=True, arbitration_id=0x20000004, data=bytes(8))],
+                                  time.monotonic())
             probe.send(can.Message(arbitration_id=0x201, data=b"\x01\x02", is_extended_id=False))  # bad DLC
             await wait_for(lambda: bridge.counters.error_frames >= 1, 5, "the error frame counted")
             await wait_for(lambda: bridge.counters.bad_frames.get("bad_dlc", 0) >= 1, 5, "the bad frame counted")
             seq = bridge.estimator.seq
             pose = bridge.estimator.pose
-            bridge._bus.shutdown()  # the bus goes away under the reader (as a deleted vcan would)
+            bridge.bus.shutdown()  # the bus goes away under the reader (as a deleted vcan would)
             await wait_for(lambda: bridge.counters.reconnects >= 1, 10, "the reconnect")
             await wait_for(lambda: bridge.estimator.seq > seq + 10, 10, "odometry resuming")
             after = bridge.estimator.pose
@@ -154,9 +156,9 @@ async def test_cmd_vel_timeout_zeroes_within_timeout_plus_a_period(timeout):
             t_last = loop.time()
             if timeout == 0.0:  # 0 disables the timeout, as in ros2_controllers: the last command holds
                 await asyncio.sleep(0.8)
-                assert bridge._commanded.any()
+                assert any(bridge.core.commanded)
             else:
-                await wait_for(lambda: not bridge._commanded.any(), 5, "zero setpoints")
+                await wait_for(lambda: not any(bridge.core.commanded), 5, "zero setpoints")
                 period = 1.0 / cfg.control.control_rate
                 # the last put was at most 0.05 s before t_last; Zenoh delivery and loop jitter: generous bound
                 assert loop.time() - t_last <= timeout + period + 0.5

@@ -163,8 +163,13 @@ def test_project_uses_the_nearest_feasible_twist(capsys, tmp_path):
 
 
 def test_out_of_range_speed_names_the_wheel(capsys):
-    # r = 0.1 m: 50 m/s is 500 rad/s, VelocityCmd goes to ±327.67
+    # r = 0.1 m: 50 m/s is 500 rad/s, VelocityCmd goes to ±327.67; the bridge refuses 50 m/s by its caps
+    # (safety.commands.max_linear 10 m/s) before that, inverse kinematics alone gets as far as the encoder
     code, out, err = run(capsys, "frames", "--config", CFG / "differential.yaml", *twist_args(50, 0, 0))
+    assert code == 2 and out == ""
+    assert len(err.strip().splitlines()) == 1 and "cap" in err and "10.0 m/s" in err
+    code, out, err = run(capsys, "frames", "--config", CFG / "differential.yaml", *twist_args(50, 0, 0),
+                         "--no-limits")
     assert code == 2 and out == ""
     assert len(err.strip().splitlines()) == 1 and "'left'" in err and "500 rad/s" in err
 
@@ -191,3 +196,164 @@ def test_wrong_number_of_headings(capsys):
 def test_bad_config_exits_2(capsys, tmp_path):
     code, _, err = run(capsys, "frames", "--config", tmp_path / "nope.yaml", *twist_args(1, 0, 0))
     assert code == 2 and err.startswith("error: ")
+
+
+# ------------------------------------------------------------------------------------ the dry run of the gate
+
+LIMITED = """limits:
+  linear: {x: {max_velocity: 1.0, max_acceleration: 1.5}}
+  max_wheel_speed: 8
+"""
+
+
+def limited_config(tmp_path, extra: str = "") -> Path:
+    """differential.yaml (r = 0.1 m, wheels ±0.25 m) with the issue's limits."""
+    path = tmp_path / "limited.yaml"
+    path.write_text((CFG / "differential.yaml").read_text() + LIMITED + extra)
+    return path
+
+
+def speeds_by_tick(protocol, msgs) -> list[tuple[float, ...]]:
+    """Decoded setpoint speeds [rad/s], one tuple (wheel order) per tick of frames (rounded to 1e-6, far below
+    the 0.01 rad/s quantum, so decoded 3.3000000000000003 compares equal to 3.3)."""
+    ticks: list[list[float]] = []
+    for m in msgs:
+        wheel, speed, _ = protocol.decode_setpoint(m)
+        if wheel == 0:
+            ticks.append([])
+        ticks[-1].append(round(speed, 6))
+    return [tuple(t) for t in ticks]
+
+
+def test_the_gate_ramps_from_rest_until_steady(capsys, tmp_path):
+    # The issue's case: 3 m/s asked; the bridge's first tick sends 1.5 m/s² · 0.02 s = 0.03 m/s = 0.3 rad/s
+    # per wheel, +0.3 rad/s per tick; max_velocity (1 m/s = 10 rad/s) is never reached because max_wheel_speed
+    # 8 rad/s scales the twist first: 26 ticks of the ramp (7.8 rad/s), then 8.0 (steady, printed once)
+    path = limited_config(tmp_path)
+    p = compile_protocol(load_config(path).protocol)
+    lines, msgs, err = frames(capsys, tmp_path, path, *twist_args(3, 0, 0))
+    assert err == ""
+    want = [round(0.3 * k, 2) for k in range(1, 27)] + [8.0]
+    assert speeds_by_tick(p, msgs) == [(w, w) for w in want]
+    stamps = sorted({float(LINE.match(line).group(1)) for line in lines})
+    assert np.allclose(np.diff(stamps), 0.02, atol=2e-6)  # one control period (50 Hz) per tick
+
+
+def test_ticks_and_no_limits(capsys, tmp_path):
+    path = limited_config(tmp_path)
+    p = compile_protocol(load_config(path).protocol)
+    _, msgs, _ = frames(capsys, tmp_path, path, *twist_args(3, 0, 0), "--ticks", "3")
+    assert speeds_by_tick(p, msgs) == [(0.3, 0.3), (0.6, 0.6), (0.9, 0.9)]
+    _, msgs, _ = frames(capsys, tmp_path, path, *twist_args(3, 0, 0), "--ticks", "40")
+    assert len(speeds_by_tick(p, msgs)) == 40 and speeds_by_tick(p, msgs)[-1] == (8.0, 8.0)
+    _, msgs, _ = frames(capsys, tmp_path, path, *twist_args(3, 0, 0), "--no-limits")
+    assert speeds_by_tick(p, msgs) == [(30.0, 30.0)]  # v / r, one tick: inverse kinematics alone
+
+
+def test_steering_rate_limit_shows_in_the_dry_run(capsys, tmp_path):
+    # CROMSCI from headings 0, a pure translation at atan2(0.4, 0.2) = 1.107 rad: every wheel turns there; at
+    # max_rate 3 rad/s and 50 Hz a heading moves at most 0.06 rad per tick, so it takes ceil(1.107 / 0.06) = 19
+    # ticks, and the wheels only reach full speed (‖v‖ / r = 4.47 rad/s) once they point the right way
+    path = tmp_path / "steered.yaml"
+    path.write_text((CFG / "steered.yaml").read_text() + "limits: {steering: {max_rate: 3.0}}\n")
+    p = compile_protocol(load_config(path).protocol)
+    _, msgs, _ = frames(capsys, tmp_path, path, *twist_args(0.2, 0.4, 0))
+    w1 = [p.decode_setpoint(m) for m in msgs if p.decode_setpoint(m)[0] == 0]
+    headings, speeds = [h for _, _, h in w1], [s for _, s, _ in w1]
+    target = math.atan2(0.4, 0.2)
+    assert len(headings) == math.ceil(target / 0.06)
+    assert np.all(np.diff(headings) > 0) and np.all(np.diff(headings) <= 0.06 + 1e-4)
+    assert headings[-1] == pytest.approx(target, abs=1e-4)
+    assert speeds[-1] == pytest.approx(math.hypot(0.2, 0.4) / 0.1, abs=0.01) and speeds[0] < 0.6 * speeds[-1]
+
+
+def test_a_tiny_lateral_component_is_admitted_and_realised(capsys, tmp_path):
+    # {"vx": 0.3, "vy": 5e-7} on a differential drive: 7e-7 m/s of sliding is within the one tolerance
+    # (1e-3 · 0.3 m/s): admitted, and the gate realises vx = 0.3 m/s (3 rad/s per wheel) instead of refusing
+    p = compile_protocol(load_config(CFG / "differential.yaml").protocol)
+    _, msgs, _ = frames(capsys, tmp_path, "differential.yaml", *twist_args(0.3, 5e-7, 0))
+    assert speeds_by_tick(p, msgs) == [(3.0, 3.0)]
+
+
+def test_hand_written_geometry_turns(capsys, tmp_path):
+    # A differential drive written by hand as a generic one, α = ±1.5708 instead of ±π/2: its turning commands
+    # break the sliding constraints by ~1e-6 of their speed; the bridge must drive them, not refuse them
+    path = tmp_path / "generic.yaml"
+    path.write_text((CFG / "differential.yaml").read_text().replace(
+        "  type: differential\n  wheel_radius: 0.1          # m\n  wheel_separation: 0.5      # m (2d)\n",
+        "  type: generic\n  wheels:\n"
+        "    - {name: left, type: fixed, alpha: 1.5708, l: 0.25, radius: 0.1, beta: 0}\n"
+        "    - {name: right, type: fixed, alpha: -1.5708, l: 0.25, radius: 0.1, beta: 3.1416}\n"))
+    cfg = load_config(path)
+    assert cfg.drive.model.infeasibility([0.3, 0.0, 1.0]) > 1e-9  # what the old absolute threshold refused
+    p = compile_protocol(cfg.protocol)
+    _, msgs, _ = frames(capsys, tmp_path, path, *twist_args(0.3, 0, 1.0))
+    # v ∓ ω·l over r: (0.3 − 0.25) / 0.1 = 0.5 and (0.3 + 0.25) / 0.1 = 5.5 rad/s (right wheel mounted
+    # backwards, β = π, as the preset's closed form has it)
+    (left, right), = speeds_by_tick(p, msgs)
+    assert (abs(left), abs(right)) == (pytest.approx(0.5, abs=0.01), pytest.approx(5.5, abs=0.01))
+
+
+async def test_frames_equals_what_a_live_bridge_sends(capsys, tmp_path):
+    """The same config and command: ``frames`` and a running bridge (virtual bus, in-process simulator) put
+    the same setpoints on the bus, tick for tick, from the first moving one until steady."""
+    import asyncio
+    import threading
+
+    from amrbridge import Bridge
+    from amrbridge.service import State
+    from tests.helpers import free_port, test_config
+    from tests.test_bridge_e2e import Client, wait_for
+
+    # one command that holds (no cmd_vel timeout) and no early tick: every step is one control period
+    path = limited_config(tmp_path, "control: {cmd_vel_timeout: 0, immediate_commands: false}\n")
+    p = compile_protocol(load_config(path).protocol)
+    _, msgs, _ = frames(capsys, tmp_path, path, *twist_args(3, 0, 0))
+    dry = speeds_by_tick(p, msgs)
+    assert max(max(t) for t in dry) == 8.0  # never the 30 rad/s of inverse kinematics alone
+
+    port = free_port()
+    cfg = test_config(path, port=port)
+    seen: list[can.Message] = []
+    stop = threading.Event()
+    watch = can.Bus(interface="virtual", channel=cfg.can.channel)
+
+    def listen() -> None:
+        while not stop.is_set():
+            m = watch.recv(0.05)
+            if m is not None:
+                seen.append(m)
+
+    def live() -> list[tuple[float, ...]]:
+        setpoints = []
+        for m in list(seen):
+            try:
+                p.decode_setpoint(m)
+            except Exception:  # heartbeats, enable frames, the simulator's feedback
+                continue
+            setpoints.append(m)
+        ticks = speeds_by_tick(p, setpoints)
+        first = next((k for k, t in enumerate(ticks) if any(t)), len(ticks))
+        return ticks[first:]
+
+    thread = threading.Thread(target=listen, daemon=True)
+    thread.start()
+    try:
+        async with Bridge(cfg, simulate=True) as bridge:
+            runner = asyncio.create_task(bridge.run())
+            client = await asyncio.to_thread(Client, port, cfg.key_prefix)
+            try:
+                await wait_for(lambda: bridge.state is State.RUNNING, 15, "running")
+                client.cmd.put(json.dumps({"vx": 3.0, "vy": 0.0, "wz": 0.0}))
+                await wait_for(lambda: len(live()) >= len(dry) + 5, 15, "the ramp and a few steady ticks")
+                got = live()  # before the shutdown's zero setpoints
+            finally:
+                await asyncio.to_thread(client.close)
+                bridge.stop()
+                await runner
+    finally:
+        stop.set()
+        thread.join(2)
+        watch.shutdown()
+    assert got[:len(dry)] == dry
+    assert set(got[len(dry):]) == {dry[-1]}  # and steady from there on

@@ -17,11 +17,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import amrbridge.service.bridge as bridge_module
-from amrbridge import Bridge
 from amrbridge.can.protocol import EXT_FLAG, TAU, FeedbackKind, FrameError, compile_protocol
 from amrbridge.estimator import Estimator, ImplausibleFeedback
 from amrbridge.ingest import encoder_handlers
+from amrbridge.service.core import BridgeCore
 from tests.helpers import ROOT, test_config
 
 NAMES = sorted(p.stem for p in (ROOT / "config").glob("*.yaml"))
@@ -33,7 +32,7 @@ CORRUPTIONS = ("dlc_short", "dlc_long", "bitflip", "garbage", "drop", "repeat", 
 
 
 class FakeClock:
-    """time for the bridge module: monotonic() advances 1 ms per call, the same sequence for both bridges."""
+    """The receive times handed to the core: monotonic() advances 1 ms per call, the same sequence for both."""
 
     def __init__(self) -> None:
         self.t = 1000.0
@@ -48,7 +47,7 @@ class FakeClock:
 
 @pytest.fixture(autouse=True)
 def quiet_slip_log(caplog):
-    caplog.set_level("CRITICAL", logger="amrbridge.service.bridge")
+    caplog.set_level("CRITICAL", logger="amrbridge.service.core")
 
 
 def key(msg: can.Message) -> int:
@@ -168,10 +167,10 @@ def corrupted_stream(name: str, seed: int, n_sets: int, *, wrap: bool = False, p
 # ----------------------------------------------------------------------------------------------- the two paths
 
 
-def bridges(name: str) -> tuple[Bridge, Bridge]:
-    generic = Bridge(CONFIGS[name], protocol=PROTOCOLS[name])
+def bridges(name: str) -> tuple[BridgeCore, BridgeCore]:
+    generic = BridgeCore(CONFIGS[name], PROTOCOLS[name])
     generic.feedback._fused = {}  # every frame through Protocol.decode → CounterChecker.check → Estimator.on_encoder
-    fused = Bridge(CONFIGS[name], protocol=PROTOCOLS[name])
+    fused = BridgeCore(CONFIGS[name], PROTOCOLS[name])
     assert fused.feedback._fused, f"{name}: no fused handler"
     return generic, fused
 
@@ -193,14 +192,15 @@ def estimator_state(e: Estimator) -> str:
                  _floats(e._steering_at_step), _floats(e.weights), step_state(e.last)))
 
 
-def bridge_state(b: Bridge) -> str:
+def bridge_state(b: BridgeCore) -> str:
     flags = sorted((k, f.wheel, f.value, f.detail) for k, f in b.flags.items())
-    return repr((estimator_state(b.estimator), list(b._checker.last_counters), b.counters.as_dict(), b.last_error,
-                 _floats(b._last_rx), _floats(b._last_hb), flags, b.state, _floats(b._commanded)))
+    return repr((estimator_state(b.estimator), list(b.feedback.checker.last_counters), b.counters.as_dict(),
+                 b.last_error, _floats(b.feedback.last_rx), _floats(b.feedback.last_hb), flags, b.state,
+                 _floats(b.commanded)))
 
 
-def run_bridges(name: str, sets, monkeypatch, *, batch: int = 1) -> tuple[Bridge, Bridge]:
-    """Feed both bridges the same frames (``batch`` per _on_frames call); compare after every call."""
+def run_bridges(name: str, sets, monkeypatch, *, batch: int = 1) -> tuple[BridgeCore, BridgeCore]:
+    """Feed both bridge cores the same frames (``batch`` per on_frames call); compare after every call."""
     generic, fused = bridges(name)
     clocks = {id(generic): FakeClock(), id(fused): FakeClock()}
     n = 0
@@ -208,15 +208,12 @@ def run_bridges(name: str, sets, monkeypatch, *, batch: int = 1) -> tuple[Bridge
         for i in range(0, len(frames), batch):
             chunk = frames[i:i + batch]
             for b in (generic, fused):
-                monkeypatch.setattr(bridge_module, "time", clocks[id(b)])
-                b._on_frames(list(chunk))
-            monkeypatch.setattr(bridge_module, "time", time)
+                b.on_frames(list(chunk), clocks[id(b)].monotonic())
             n += len(chunk)
             assert bridge_state(fused) == bridge_state(generic), f"{name}: differs after frame {n}"
-        if reconnect:  # what _reconnect does
+        if reconnect:  # what a reconnect does
             for b in (generic, fused):
-                b.estimator.rebaseline()
-                b._checker.reset()
+                b.feedback.rebaseline()
     return generic, fused
 
 
@@ -273,7 +270,7 @@ class Pair:
 def test_every_config_has_fused_handlers_for_exactly_its_encoder_messages():
     for name in NAMES:
         proto = PROTOCOLS[name]
-        b = Bridge(CONFIGS[name], protocol=proto)
+        b = BridgeCore(CONFIGS[name], proto)
         want = {lay.key for lay in proto.rx_layouts if lay.kind is FeedbackKind.ENCODER}
         assert all(lay.state < 0 and lay.error_code < 0 for lay in proto.rx_layouts if lay.key in want)
         assert set(b.feedback._fused) == want, name
@@ -296,12 +293,11 @@ def test_valid_frames_same_state_and_the_fused_path_is_taken(name, monkeypatch):
     stream = Stream(name, random.Random(1))
     frames = [f for _ in range(300) for f in stream.set()]
     clock = FakeClock()
-    monkeypatch.setattr(bridge_module, "time", clock)
     for i in range(0, len(frames), 16):
-        generic._on_frames(frames[i:i + 16])
+        generic.on_frames(frames[i:i + 16], clock.monotonic())
     clock.t = 1000.0
     for i in range(0, len(frames), 16):
-        fused._on_frames(frames[i:i + 16])
+        fused.on_frames(frames[i:i + 16], clock.monotonic())
     n_enc = sum(1 for f in frames if key(f) in fused.feedback._fused)
     assert calls["n"] == n_enc > 0
     assert not generic.counters.bad_frames and generic.counters.poses > 250

@@ -11,9 +11,9 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from amrbridge import Bridge
 from amrbridge.can.protocol import compile_protocol
 from amrbridge.messages import encode_twist_cdr
+from amrbridge.service.core import BridgeCore
 from tests.helpers import ROOT, test_config
 
 CONFIGS = {name: test_config(ROOT / "config" / f"{name}.yaml") for name in ("differential", "mecanum", "steered",
@@ -49,15 +49,15 @@ def _fuzz_frames(name):
     @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
     @given(batch=st.lists(frames(ids), min_size=1, max_size=40))
     def run(batch):
-        bridge = Bridge(cfg, protocol=PROTOCOLS[name])
-        bridge._on_frames(batch)  # the reader's callback, exactly as the bus delivers batches
-        c = bridge.counters
+        core = BridgeCore(cfg, PROTOCOLS[name])
+        core.on_frames(batch, 0.0)  # as the reader delivers batches
+        c = core.counters
         assert c.frames == len(batch)
         assert c.feedback + sum(c.bad_frames.values()) + c.error_frames == len(batch)  # every frame accounted
         assert set(c.bad_frames) <= {"unknown_id", "bad_dlc", "counter", "crc", "range", "unsupported", "implausible"}
-        p = bridge.estimator.pose
+        p = core.estimator.pose
         assert all(math.isfinite(v) for v in (p.x, p.y, p.theta))
-        assert c.setpoint_frames == 0 and not bridge._commanded.any()  # frames never cause setpoints
+        assert c.setpoint_frames == 0 and not any(core.commanded)  # frames never cause setpoints
 
     run()
 
@@ -98,15 +98,19 @@ encodings = st.sampled_from([None, "", "application/json", "text/plain;utf-8", "
 @given(samples=st.lists(st.tuples(payloads, encodings), min_size=1, max_size=10))
 def test_fuzz_commands(samples):
     cfg = CONFIGS["differential"]
-    bridge = Bridge(cfg, protocol=PROTOCOLS["differential"])
+    core = BridgeCore(cfg, PROTOCOLS["differential"])
     caps = cfg.safety.commands
+    length = 0.25  # m: differential.yaml's wheels sit wheel_separation / 2 from the centre
     for payload, enc in samples:
-        bridge._on_cmd_sample((payload, enc or "", False, 0.0))
-        cmd = bridge._cmd
+        verdict = core.on_cmd_vel(payload, enc or "", 0.0)
+        assert (verdict.command is not None) + (verdict.refused is not None) + (verdict.bad is not None) == 1
+        cmd = core.command
         if cmd is not None:  # whatever was accepted is finite, within the caps and feasible
             v = np.array([cmd.vx, cmd.vy, cmd.wz])
             assert np.isfinite(v).all()
             assert max(abs(cmd.vx), abs(cmd.vy)) <= caps.max_linear and abs(cmd.wz) <= caps.max_angular
-            assert bridge.model.infeasibility(v) < 1e-6
-    c = bridge.counters
+            # the one tolerance rule (kinematics/tolerance.py): 1e-3 of the speed scale + 1e-9 m/s
+            tol = 1e-3 * (math.hypot(cmd.vx, cmd.vy) + abs(cmd.wz) * length) + 1e-9
+            assert core.model.infeasibility(v) <= tol
+    c = core.counters
     assert c.commands + sum(c.bad_commands.values()) + sum(c.refused_commands.values()) == len(samples)

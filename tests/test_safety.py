@@ -11,6 +11,7 @@ from amrbridge.config import load_config_text
 from amrbridge.errors import ConfigError
 from amrbridge.kinematics import drives
 from amrbridge.safety import Action, AxisLimits, CommandGate, Infeasible, Limits, Safety, TrackingCheck
+from amrbridge.safety.admission import Refusal
 from amrbridge.safety.config import (
     AngularLimits,
     LinearLimits,
@@ -87,7 +88,8 @@ def test_no_command_is_zero_and_resets():
 def test_infeasible_twist_rejected_or_projected():
     model = drives.differential(0.1, 0.5)
     out = gate(model).step(np.array([0.2, 0.3, 0.0]), DT)
-    assert out.refused == "infeasible" and not out.wheel_speeds.any()
+    assert out.refused.reason is Refusal.INFEASIBLE and not out.wheel_speeds.any()
+    assert "'left'" in out.refused.detail and "slide sideways" in out.refused.detail
     out = gate(model, safety=Safety(infeasible=Infeasible.PROJECT)).step(np.array([0.2, 0.3, 0.0]), DT)
     assert out.refused is None and "projected" in out.notes
     np.testing.assert_allclose(out.twist, [0.2, 0.0, 0.0], atol=1e-12)
@@ -144,7 +146,8 @@ def test_steering_angle_limits_refuse_unreachable_headings():
     ok = g.step(np.array([1.0, 0.0, 0.2]), DT)
     assert ok.refused is None
     tight = g.step(np.array([0.2, 0.0, 2.0]), DT)  # ICR inside the track: front wheels near ±90°
-    assert tight.refused is not None and "outside" in tight.refused
+    assert tight.refused is not None and tight.refused.reason is Refusal.STEERING
+    assert "outside" in tight.refused.detail
     assert not tight.wheel_speeds.any()
 
 

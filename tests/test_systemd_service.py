@@ -99,7 +99,7 @@ async def test_a_stuck_control_loop_stops_the_watchdog_pings(notify, monkeypatch
         try:
             await asyncio.to_thread(notify.wait_for, "WATCHDOG=1", 10)
             assert bridge.state in (State.STARTING, State.RUNNING)
-            control = next(t for t in bridge._tasks if t.get_name() == "control")
+            control = bridge.tasks["control"]
             control.cancel()  # the control loop stops beating, as a stuck loop would
             await asyncio.sleep(0.5)  # let any ping already due go out
             await asyncio.to_thread(notify.drain, 0.2)

@@ -1,22 +1,28 @@
-"""``amrbridge frames``: the command path as a dry run, setpoint frames printed in candump log format.
+"""``amrbridge frames``: the dry run of the command path, setpoint frames printed in candump log format.
 
-A body twist goes through inverse kinematics (fresh: every steerable wheel's current heading is 0, or as
-``--steering`` gives it) and the protocol's setpoint encoding, exactly as the bridge would send it; each
-frame is printed as one ``candump -L`` line, ``(t) iface ID#DATA``::
+The twist goes through the bridge's own command path (``service/command_path.py``: admission, then the
+command gate — limits, traction, saturation, steering — and the setpoint encoding), from rest, one control
+period (``control.control_rate``) per tick: exactly the setpoints a running bridge puts on the bus for a
+command that arrives and stays. By default it runs until the setpoints stop changing (steady), at most
+:data:`MAX_SECONDS` of ticks; ``--ticks N`` runs N. ``--no-limits`` prints the inverse kinematics alone
+(one tick, no caps and no gate; the feasibility rule still applies). Steerable wheels start at heading 0,
+or where ``--steering`` says.
+
+Each frame is one ``candump -L`` line, ``(t) iface ID#DATA``, tick k stamped now + k periods::
 
     (1700000000.000000) vcan0 101#F4010000000000F7
 
 (3 hex digits for a standard id, 8 for an extended one; uppercase data), so ``canplayer -I`` or
-``can.LogReader`` reads it back. A twist the drive cannot follow (``model.infeasibility > 1e-9``) is
-refused unless ``--project`` replaces it with the nearest feasible one; a wheel speed or heading outside
-its DBC range is refused. Both exit 2 with one line on stderr.
+``can.LogReader`` reads it back. A twist the bridge would refuse (beyond the caps; infeasible by the one
+tolerance rule unless ``--project`` replaces it by the nearest feasible one; a heading outside the steering
+limits; a value outside its DBC range) exits 2 with the refusal on stderr.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
-import math
 import sys
 import time
 
@@ -25,8 +31,10 @@ import numpy as np
 
 from amrbridge.cli.common import add_config_argument, config_of, finite_float, float_list
 
-#: A twist breaking a sliding constraint by more than this [m/s, rad/s] is infeasible.
-FEASIBILITY_TOL = 1e-9
+#: Without --ticks, stop after this much simulated time [s] if the setpoints never settle.
+MAX_SECONDS = 120.0
+#: Setpoints that change by less than this [rad/s, rad] from one tick to the next are steady.
+STEADY = 1e-9
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -34,6 +42,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vx", type=finite_float, required=True, help="forward speed [m/s]")
     p.add_argument("--vy", type=finite_float, required=True, help="left speed [m/s]")
     p.add_argument("--wz", type=finite_float, required=True, help="yaw rate, counter-clockwise [rad/s]")
+    p.add_argument("--ticks", type=int, default=None, metavar="N",
+                   help="control ticks to run (default: until the setpoints are steady)")
+    p.add_argument("--no-limits", action="store_true",
+                   help="inverse kinematics alone: one tick, no caps, limits or steering stage")
     p.add_argument("--steering", type=float_list, default=None, metavar="H1,H2,…",
                    help="current heading per steerable wheel in order [rad] (default: all 0)")
     p.add_argument("--channel", default=None, metavar="NAME", help="interface name in the output "
@@ -48,36 +60,39 @@ def candump_line(msg: can.Message, channel: str, timestamp: float) -> str:
     return f"({timestamp:.6f}) {channel} {ident}#{bytes(msg.data).hex().upper()}"
 
 
-def violated_constraint(model, twist: np.ndarray) -> str:
-    """Which sliding constraint ``twist`` breaks most, in words (the rows of ``model.infeasibility``)."""
-    from amrbridge.kinematics.model import Coupling
-    from amrbridge.kinematics.wheels import WheelType, sliding_row
+def dry_run(path, twist: np.ndarray, period: float, ticks: int | None) -> list[list[can.Message]]:
+    """The setpoint frames of each tick of ``path`` (a CommandPath) commanded ``twist`` from rest: ``ticks``
+    of them, or until steady. Raises UsageError for a refusal."""
+    from amrbridge.cli import UsageError
 
-    worst, text = -1.0, "a sliding constraint"
-    for w in model.wheels:
-        if w.type is not WheelType.FIXED:
-            continue
-        row = sliding_row(w)
-        if w.skid:  # skid wheels: only the lateral velocity at the kinematic centre is constrained
-            row[2] = 0.0
-        r = abs(float(row @ twist))
-        if r > worst:
-            worst = r
-            text = (f"fixed wheel {w.name!r} would slide sideways at {r:.6g} m/s" if not w.skid else
-                    f"skid wheels allow no lateral velocity at the centre (vy = {twist[1]:.6g} m/s)")
-    for g in model.groups:
-        if g.coupling is Coupling.PARALLEL and len(g.wheels) > 1 and abs(twist[2]) > worst:
-            worst = abs(float(twist[2]))
-            text = (f"parallel steering group ({', '.join(g.wheels)}) cannot rotate the body "
-                    f"(wz = {twist[2]:.6g} rad/s)")
-    return text
+    out: list[list[can.Message]] = []
+    last: np.ndarray | None = None
+    limit = ticks if ticks is not None else max(1, round(MAX_SECONDS / period))
+    for _ in range(limit):
+        step = path.step(twist, period)
+        if step.refused is not None:
+            raise UsageError(f"refused on tick {len(out) + 1}: {step.refused}")
+        now = np.concatenate([step.output.wheel_speeds, step.output.steering])
+        if ticks is None and last is not None and np.allclose(now, last, rtol=0.0, atol=STEADY):
+            return out  # steady: the previous tick already printed these setpoints
+        out.append(step.frames)
+        last = now
+    if ticks is None:
+        print(f"not steady after {limit} ticks ({MAX_SECONDS:g} s)", file=sys.stderr)
+    return out
 
 
 def main(args: argparse.Namespace) -> int:
-    from amrbridge.can.protocol import FrameError, compile_protocol
+    from amrbridge.can.protocol import compile_protocol
     from amrbridge.cli import UsageError
+    from amrbridge.safety import Infeasible, Refusal
+    from amrbridge.service.command_path import CommandPath
 
     cfg = config_of(args)
+    if args.project:
+        cfg = dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, infeasible=Infeasible.PROJECT))
+    if args.ticks is not None and args.ticks < 1:
+        raise UsageError(f"--ticks: must be ≥ 1, got {args.ticks}")
     model = cfg.drive.model
     steerable = model.steerable
     if args.steering is not None and len(args.steering) != len(steerable):
@@ -85,33 +100,35 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError(f"--steering: expected {len(steerable)} values (steerable wheels: {names}), "
                          f"got {len(args.steering)}")
     twist = np.array([args.vx, args.vy, args.wz], dtype=float)
-    bad = model.infeasibility(twist)
-    if bad > FEASIBILITY_TOL:
-        if not args.project:
-            raise UsageError(f"infeasible twist for a {model.name} drive: {violated_constraint(model, twist)} "
-                             f"(infeasibility {bad:.6g}); --project uses the nearest feasible twist")
-        twist = model.project_feasible(twist)
-        twist[np.abs(twist) < 1e-12] = 0.0  # no -0.0 / 1e-17 noise from the projector
-        print("projected twist: " + json.dumps({"vx": float(twist[0]), "vy": float(twist[1]),
-                                                "wz": float(twist[2])}), file=sys.stderr)
+    path = CommandPath(cfg, compile_protocol(cfg.protocol))
     current = np.zeros(len(steerable)) if args.steering is None else np.asarray(args.steering, dtype=float)
-    inv = model.inverse(twist, current)
-    protocol = compile_protocol(cfg.protocol)
-    steer_slot = {name: k for k, name in enumerate(w.name for w in steerable)}
-    frames: list[can.Message] = []
-    for i, wheel in enumerate(model.wheels):
-        speed = float(inv.wheel_speeds[i])
-        k = steer_slot.get(wheel.name)
-        heading = None if k is None else float(inv.steering[k])
-        if not math.isfinite(speed):  # cannot happen for a finite twist; the protocol would refuse it anyway
-            raise UsageError(f"wheel {wheel.name!r}: speed {speed!r} rad/s is not finite")
-        try:
-            frames += protocol.encode_setpoint(i, speed, heading)
-        except FrameError as e:
-            what = f"speed {speed:.6g} rad/s" + ("" if heading is None else f", heading {heading:.6g} rad")
-            raise UsageError(f"wheel {wheel.name!r}: {what} cannot be encoded: {e}") from None
+    path.set_headings(current)
+    infeasible = path.admission.infeasible(twist)
+    if args.project and infeasible is not None:
+        shown = model.project_feasible(twist)
+        shown[np.abs(shown) < 1e-12] = 0.0  # no -0.0 / 1e-17 noise from the projector
+        print("projected twist: " + json.dumps({"vx": float(shown[0]), "vy": float(shown[1]),
+                                                "wz": float(shown[2])}), file=sys.stderr)
+    if args.no_limits:
+        if infeasible is not None:
+            if not args.project:
+                raise UsageError(f"{infeasible}; --project uses the nearest feasible twist")
+            twist = model.project_feasible(twist)
+        inv = model.inverse(twist, current)
+        frames, refused = path.encode(inv.wheel_speeds, inv.steering)
+        if refused is not None:
+            raise UsageError(str(refused))
+        ticks = [frames]
+    else:
+        refused = path.admit(twist)
+        if refused is not None:
+            hint = "; --project uses the nearest feasible twist" if refused.reason is Refusal.INFEASIBLE else ""
+            raise UsageError(f"the bridge would refuse this command: {refused}{hint}")
+        ticks = dry_run(path, twist, 1.0 / cfg.control.control_rate, args.ticks)
     channel = args.channel or cfg.can.channel
-    now = time.time()
-    sys.stdout.write("".join(candump_line(m, channel, now) + "\n" for m in frames))
+    t0, period = time.time(), 1.0 / cfg.control.control_rate
+    sys.stdout.write("".join(candump_line(m, channel, t0 + k * period) + "\n"
+                             for k, frames in enumerate(ticks) for m in frames))
     sys.stdout.flush()
     return 0
+

@@ -14,7 +14,11 @@ from amrbridge.schema import spec
 class Action(Enum):
     WARN = "warn"  # flag on …/status, count, keep driving
     LIMIT = "limit"  # also scale commands down by limit_scale while the check is flagged
-    STOP = "stop"  # zero setpoints while the check is flagged
+    STOP = "stop"  # zero setpoints, latched (see HOLD_DOC)
+
+
+HOLD_DOC = ("action stop latches: null = until a clear ({\"clear\": true} on …/estop); a number = also released "
+            "once the check has passed for this long")
 
 
 class Infeasible(Enum):
@@ -76,6 +80,7 @@ class TractionSettings:
 class ResidualSettings:
     threshold: float = spec(0.05, unit="m/s", doc="forward-kinematics residual that flags slip", rule="gt0")
     action: Action = spec(Action.WARN, doc="warn | limit | stop while flagged")
+    hold: float | None = spec(None, unit="s", doc=HOLD_DOC, rule="gt0")
     downweight: bool = spec(True, doc="odometry ignores the wheel named by the check while flagged")
 
 
@@ -86,6 +91,7 @@ class TrackingSettings:
     acceleration: float = spec(20.0, unit="rad/s^2", doc="how fast a healthy wheel follows a command step",
                                rule="gt0")
     action: Action = spec(Action.STOP, doc="warn | limit | stop while flagged")
+    hold: float | None = spec(None, unit="s", doc=HOLD_DOC, rule="gt0")
 
 
 @dataclass(frozen=True)

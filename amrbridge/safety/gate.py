@@ -3,8 +3,9 @@
 Per control period (dt):
 
 1. no command (none yet, timed out, e-stop, fault)  → zero at once; the limiter state resets
-2. feasibility (slip check 1): a twist breaking a sliding constraint was refused on arrival, or is
-   projected here (``safety.infeasible: project``)
+2. feasibility (slip check 1, the one tolerance of kinematics/tolerance.py that admission uses too): a
+   twist breaking a sliding constraint was refused on arrival, or is projected here
+   (``safety.infeasible: project``)
 3. per-axis limits: jerk → acceleration → velocity (limits.py, ros2_controllers' semantics)
 4. traction (slip check 2): body acceleration ≤ μ·g and centripetal v·ω ≤ μ·g (scales v and ω together,
    so the path keeps its curvature); every wheel's rim acceleration ≤ μ·g
@@ -26,7 +27,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from amrbridge.kinematics.model import DriveModel
+from amrbridge.kinematics.tolerance import Feasibility
 from amrbridge.kinematics.wheels import wrap_angle
+from amrbridge.safety.admission import Refusal, Refused, infeasible_detail
 from amrbridge.safety.config import Action, Infeasible, Limits, Safety
 from amrbridge.safety.limits import limit
 
@@ -41,7 +44,7 @@ class GateOutput:
     steering: np.ndarray
     twist: np.ndarray
     notes: tuple[str, ...] = ()
-    refused: str | None = None  # the command could not be realised safely: zero was sent instead
+    refused: Refused | None = None  # the command could not be realised safely: zero was sent instead
 
 
 @dataclass
@@ -58,6 +61,7 @@ class CommandGate:
             self.headings = self.model.default_steering()
         lim = self.limits
         self._axes = (lim.linear.x, lim.linear.y, lim.angular.z)
+        self.feasibility = Feasibility(self.model)  # the same rule as admission (kinematics/tolerance.py)
 
     def reset(self) -> None:
         """Forget the limiter history (after a stop: the robot is at rest)."""
@@ -75,13 +79,14 @@ class CommandGate:
             return self.zero()
         notes: list[str] = []
         xi = np.asarray(twist, dtype=float)
-        if self.model.infeasibility(xi) > 1e-9:
+        if not self.feasibility.feasible(xi):
             if self.safety.infeasible is Infeasible.PROJECT:
                 xi = self.model.project_feasible(xi)
                 notes.append("projected")
             else:  # normally refused on arrival; a late one must not move the wheels either
                 out = self.zero()
-                return GateOutput(out.wheel_speeds, out.steering, out.twist, ("infeasible",), "infeasible")
+                why = Refused(Refusal.INFEASIBLE, infeasible_detail(self.model, xi, self.model.infeasibility(xi)))
+                return GateOutput(out.wheel_speeds, out.steering, out.twist, ("infeasible",), why)
         # 3. per-axis limits
         limited = np.array([limit(float(xi[k]), float(self._v0[k]), float(self._v1[k]), dt, self._axes[k])
                             for k in range(3)])
@@ -116,7 +121,8 @@ class CommandGate:
             steer, speeds, refused = self._steering(target, speeds, dt)
             if refused:
                 out = self.zero()
-                return GateOutput(out.wheel_speeds, out.steering, out.twist, (*notes, "steering"), refused)
+                return GateOutput(out.wheel_speeds, out.steering, out.twist, (*notes, "steering"),
+                                  Refused(Refusal.STEERING, refused))
             self.headings = steer
         self._v1, self._v0 = self._v0, xi
         return GateOutput(speeds, steer, xi, tuple(notes))

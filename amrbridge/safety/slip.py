@@ -123,3 +123,35 @@ class TrackingCheck:
         self._expected = [0.0] * len(self.names)
         self._flagged = [None] * len(self.names)
         self._last = None
+
+
+class StopLatch:
+    """A slip check with action ``stop`` latches: once it has flagged, the flag (and the stop) holds
+
+    - until :meth:`clear` (the operator's ``{"clear": true}``), always; and
+    - with ``hold`` set, also until the check has passed for ``hold`` seconds without interruption.
+
+    Why a latch: stopping makes the evidence go away (a locked wheel commanded to 0 reads 0, a slipping one
+    stops spinning), so an unlatched stop let the robot go again at once, trip again after the check's
+    window, and pivot about the locked wheel in bursts. A pass only counts when the check was evaluated
+    (``update`` called): time without feedback is not evidence that the fault cleared.
+    """
+
+    def __init__(self, hold: float | None) -> None:
+        self.hold = hold
+        self.flag: SlipFlag | None = None  # what tripped the latch (names the wheel), None when released
+        self._passing_since: float | None = None
+
+    def update(self, now: float, flag: SlipFlag | None) -> SlipFlag | None:
+        """One evaluation of the check at ``now`` [s]; returns the latched flag (None: released)."""
+        if flag is not None:
+            self.flag, self._passing_since = flag, None
+        elif self.flag is not None and self.hold is not None:
+            if self._passing_since is None:
+                self._passing_since = now
+            if now - self._passing_since >= self.hold:
+                self.clear()
+        return self.flag
+
+    def clear(self) -> None:
+        self.flag, self._passing_since = None, None

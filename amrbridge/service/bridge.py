@@ -1,19 +1,20 @@
-"""The bridge service: one asyncio context manager owns the whole lifecycle.
+"""The bridge service: a thin asyncio shell around the pure core (``service/core.py``) that only moves data.
 
 ::
 
     async with Bridge(load_config(path)) as bridge:
         await bridge.run()          # until bridge.stop() (SIGTERM/SIGINT in the CLI)
 
-Enter: compile the protocol, open the bus with kernel filters for exactly the consumed ids, start the
-frame reader, open the Zenoh session, declare the key space, start the supervisor (control loop, host
-heartbeat, status publisher, systemd watchdog, bus reconnect), then READY=1.
+Enter: compile the protocol, open the bus (kernel filters for exactly the consumed ids) and its frame
+reader, start the core, open the Zenoh session, declare the key space, start the supervisor, READY=1.
+The supervisor is one ``asyncio.TaskGroup`` that owns every task: control tick, host heartbeat, status,
+systemd watchdog, pose publisher and the bus link (its reconnect loop included), so nothing outlives it.
 Exit, in a fixed order: stop the tasks → zero setpoints (sent and on the bus) → STOPPING=1 → undeclare
 Zenoh (liveliness first) → close the session → stop the reader → close the bus. Exit is idempotent.
 
 Threads: only the CAN reader thread (virtual bus) and Zenoh's callback threads exist besides the loop, and
-both only hand data over (see handoff.py). Everything else runs on the loop; nothing here blocks it except
-the Zenoh put, which is a non-blocking enqueue.
+both only hand data over (handoff.py); a ``…/status`` query reads the snapshot bytes the loop publishes
+(publisher.py). Nothing here blocks the loop except the Zenoh put, which is a non-blocking enqueue.
 """
 
 from __future__ import annotations
@@ -21,29 +22,30 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import math
 import random
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import can
-import numpy as np
 
 from amrbridge import messages
 from amrbridge.can.bus import FrameReader, open_bus_from_section, send
-from amrbridge.can.protocol import EXT_FLAG, FrameError, Protocol, compile_protocol
+from amrbridge.can.protocol import Protocol, compile_protocol
 from amrbridge.config import Config
 from amrbridge.errors import LinkError
-from amrbridge.estimator import ImplausibleFeedback, OdometryStep
-from amrbridge.feedback import FeedbackPipeline
-from amrbridge.kinematics.wheels import WheelType
-from amrbridge.safety import Action, CommandGate, Infeasible, SlipFlag, TrackingCheck, redundancy, residual_check
+from amrbridge.estimator import Estimator, OdometryStep
+from amrbridge.safety import SlipFlag
+from amrbridge.service.core import BridgeCore
 from amrbridge.service.handoff import LatestSlot, to_loop
+from amrbridge.service.publisher import Publisher
 from amrbridge.service.status import Counters, State
 from amrbridge.systemd import Notifier
 
 log = logging.getLogger(__name__)
+
+#: Reconnect backoff [s]: first delay, cap (each delay is jittered by ×0.5…1.5).
+BACKOFF = (0.1, 2.0)
 
 
 class Bridge:
@@ -56,63 +58,87 @@ class Bridge:
         self.simulate = simulate
         self.notifier = notifier or Notifier()
         self.status_line = status_line
-        self.model = config.drive.model
         # every frame the bridge uses is resolved now: a missing message or signal fails construction
         self.protocol: Protocol = protocol if protocol is not None else compile_protocol(config.protocol)
-        self.feedback = FeedbackPipeline(self.protocol, self.model, integration=config.drive.odometry.integration,
-                                         max_speed=config.control.max_feedback_speed)
-        self.estimator = self.feedback.estimator
-        self.counters = Counters()
-        self.state = State.STOPPED
-        self.last_error: str | None = None
-        self.fault_reasons: dict[str, str] = {}
+        self.core = BridgeCore(config, self.protocol)
         self.firmware: Any = None
         self._entered = False
         self._closed = True
         self._bus: can.BusABC | None = None
         self._reader: FrameReader | None = None
+        self._link_ok = False
+        self._link_failed = asyncio.Event()
         self._session: Any = None
-        self._zio: Any = None
-        self._tasks: list[asyncio.Task] = []
+        self._publisher: Publisher | None = None
+        self._supervisor: asyncio.Task | None = None
+        self._tasks: dict[str, asyncio.Task] = {}
         self._stop = asyncio.Event()
-        n = self.model.n_wheels
-        self._steer_idx = [i for i, w in enumerate(self.model.wheels) if w.type is WheelType.STEERABLE]
-        self._measured = [i for i, w in enumerate(self.model.wheels)
-                          if w.measured and w.type not in (WheelType.CASTOR, WheelType.SPHERICAL)]
-        self._last_rx = self.feedback.last_rx  # monotonic receive time of each wheel's encoder frame
-        self._last_hb = self.feedback.last_hb
-        self._hb_expected = self.feedback.heartbeat_expected
-        self.gate = CommandGate(self.model, config.limits, config.safety)
-        self._redundant = redundancy(self.model) > 0
-        self._tracking = TrackingCheck(self.model.wheel_names, config.safety.tracking.tolerance,
-                                       config.safety.tracking.window, config.safety.tracking.acceleration)
-        self.flags: dict[str, SlipFlag] = {}  # slip checks flagged right now, by check name
-        self._commanded = np.zeros(n)  # wheel speeds last sent [rad/s]
-        self._commanded_list = [0.0] * n  # the same as plain floats, for the tracking check
-        self._tracked_poses = 0  # counters.poses when the tracking check last ran
-        self._last_notes: tuple[str, ...] = ()
-        self._setpoint_counter = [0] * n
-        self._hb_counter = 0
-        self._estop_counter = 0
-        self._cmd: messages.Command | None = None
-        self._cmd_time = -math.inf
-        # a fresh command wakes the control loop early, unless a jerk limit needs equal steps
-        self._immediate = config.control.immediate_commands and not config.limits.jerk_limited
-        self._wake = asyncio.Event()
-        self._estop = False
+        self._wake = asyncio.Event()  # a fresh command for an early tick
         self._control_beat = time.monotonic()
-        self._pose_pub_step: OdometryStep | None = None
-        self._odom_encoder = messages.OdometryEncoder(config.control.frame_id, config.control.child_frame_id)
-        self._checker = self.feedback.checker
+        self._pose_pending: OdometryStep | None = None
+        self._snapshot_rev = -1
         self._cmd_slot: LatestSlot | None = None
-        self._bus_ok = False
+
+    # ------------------------------------------------------------------ what the core knows
+    @property
+    def model(self):
+        return self.core.model
+
+    @property
+    def state(self) -> State:
+        return self.core.state
+
+    @property
+    def counters(self) -> Counters:
+        return self.core.counters
+
+    @property
+    def estimator(self) -> Estimator:
+        return self.core.estimator
+
+    @property
+    def pose(self):
+        return self.core.estimator.pose
+
+    @property
+    def flags(self) -> Mapping[str, SlipFlag]:
+        return self.core.flags
+
+    @property
+    def fault_reasons(self) -> dict[str, str]:
+        return self.core.fault_reasons
+
+    @property
+    def last_error(self) -> str | None:
+        return self.core.last_error
+
+    def status_dict(self) -> dict[str, Any]:
+        return self.core.status()
+
+    def wheels_dict(self) -> list[dict[str, Any]]:
+        return self.core.wheels(time.monotonic())
+
+    # ------------------------------------------------------------------ what the shell holds
+    @property
+    def bus(self) -> can.BusABC | None:
+        """The open bus (None while the link is being reopened or after exit)."""
+        return self._bus
+
+    @property
+    def publisher(self) -> Publisher | None:
+        """Everything the bridge puts on Zenoh (None until entered)."""
+        return self._publisher
+
+    @property
+    def tasks(self) -> Mapping[str, asyncio.Task]:
+        """The supervised tasks by name (control, heartbeat, status, watchdog, publish, link)."""
+        return dict(self._tasks)
 
     # ------------------------------------------------------------------ lifecycle
     async def __aenter__(self) -> Bridge:
         if self._entered:
             raise RuntimeError("Bridge is already running (an instance can be entered once)")
         self._entered, self._closed = True, False
-        self.state = State.STARTING
         try:
             await self._start()
         except BaseException:
@@ -134,42 +160,47 @@ class Bridge:
 
             self.firmware = Firmware(cfg, protocol=self.protocol)
             await self.firmware.__aenter__()
-        self._open_bus()
-        self.feedback.restart_clocks(time.monotonic())  # timeouts count from start-up
+        self._open_link()
+        self.core.start(time.monotonic())  # timeouts count from here
         init_logging()
         self._session = await asyncio.to_thread(open_session, cfg.zenoh)
-        self._zio = ZenohEndpoints(self._session, cfg.key_prefix)
-        self._cmd_slot = LatestSlot(loop, self._on_cmd_sample)
-        self._zio.declare(on_cmd_vel=lambda p, e, d: self._cmd_slot.put((p, e, d, time.monotonic())),
-                          on_estop=to_loop(loop, self._on_estop_sample),
-                          status_reply=lambda: messages.encode_json(self.status_dict()),
-                          config_reply=lambda: messages.encode_effective_config(cfg.as_dict()))
-        self._tasks = [loop.create_task(c, name=n) for n, c in (
-            ("control", self._control_loop()), ("heartbeat", self._heartbeat_loop()),
-            ("status", self._status_loop()), ("watchdog", self._watchdog_loop()),
-            ("publish", self._publish_loop()))]
+        zio = ZenohEndpoints(self._session, cfg.key_prefix)
+        publisher = self._publisher = Publisher(zio, cfg.control)
+        self._refresh_snapshot()
+        config_bytes = messages.encode_effective_config(cfg.as_dict())
+        slot = self._cmd_slot = LatestSlot(loop, self._on_cmd_vel)
+        zio.declare(on_cmd_vel=lambda p, e, d: slot.put((p, e, d, time.monotonic())),
+                    on_estop=to_loop(loop, self._on_estop),
+                    status_reply=lambda: publisher.status_snapshot,  # Zenoh thread: one attribute read
+                    config_reply=lambda: config_bytes)
+        self._supervisor = loop.create_task(self._supervise(), name="supervisor")
         self.notifier.ready()
         self.notifier.status(f"running: bus {cfg.can.interface}:{cfg.can.channel}, zenoh {cfg.key_prefix}")
 
-    def _open_bus(self) -> None:
-        assert self.protocol is not None
-        self._bus = open_bus_from_section(self.config.can, self.protocol.can_filters())
-        self._reader = FrameReader(self._bus, self._on_frames, self._on_bus_error)
-        self._reader.start()
-        self._bus_ok = True
+    async def _supervise(self) -> None:
+        """Every task of the running bridge, in one TaskGroup: one that dies takes the others with it (run()
+        re-raises); a task that returns (no watchdog asked for, no publish_rate) is fine."""
+        async with asyncio.TaskGroup() as tg:
+            for name, coro in (("control", self._control_loop()), ("heartbeat", self._heartbeat_loop()),
+                               ("status", self._status_loop()), ("watchdog", self._watchdog_loop()),
+                               ("publish", self._publish_loop()), ("link", self._link_loop())):
+                self._tasks[name] = tg.create_task(coro, name=name)
 
     async def run(self) -> None:
         """Serve until :meth:`stop`. Re-raises if a supervised task died."""
+        sup = self._supervisor
+        if sup is None:
+            raise RuntimeError("Bridge.run() needs an entered bridge (async with Bridge(...))")
         stop = asyncio.ensure_future(self._stop.wait())
-        pending = {stop, *self._tasks}
         try:
-            while stop in pending:
-                done, pending = await asyncio.wait(pending, return_when=asyncio.FIRST_COMPLETED)
-                for t in done:  # a task that returns (e.g. no watchdog configured) is fine; one that dies is not
-                    if t is not stop and not t.cancelled() and t.exception() is not None:
-                        raise t.exception()  # type: ignore[misc]
+            await asyncio.wait({stop, sup}, return_when=asyncio.FIRST_COMPLETED)
         finally:
             stop.cancel()
+        if sup.done() and not sup.cancelled() and sup.exception() is not None:
+            exc = sup.exception()
+            if isinstance(exc, BaseExceptionGroup) and len(exc.exceptions) == 1:
+                raise exc.exceptions[0] from exc
+            raise exc  # type: ignore[misc]
 
     def stop(self) -> None:
         """Ask :meth:`run` to return (safe from signal handlers on the loop)."""
@@ -180,329 +211,135 @@ class Bridge:
             return
         self._closed = True
         self._stop.set()
-        for t in self._tasks:
-            t.cancel()
-        for t in self._tasks:
+        if self._supervisor is not None:  # every task, the link's reconnect loop included, ends here
+            self._supervisor.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
-                await t
-        self._tasks = []
-        if self._bus is not None and self._bus_ok and self.protocol is not None:
+                await self._supervisor
+            self._supervisor = None
+        self._tasks = {}
+        if self._link_ok:
             # zero setpoints twice, one control period apart: the drives see them even if one frame is lost
-            self._send_zero()
-            await asyncio.sleep(min(0.05, 1.0 / self.config.control.control_rate))
-            self._send_zero()
-            self._enable(False)
-        self.state = State.STOPPED
+            self._send(self.core.zero_frames())
+            await asyncio.sleep(min(0.05, self.core.period))
+            self._send(self.core.zero_frames() + self.core.disable_frames())
+        self.core.shutdown()
         self.notifier.stopping()
-        if self._zio is not None:
-            self._zio.close()
-            self._zio = None
+        if self._publisher is not None:
+            self._publisher.close()
+            self._publisher = None
             await asyncio.sleep(0.1)  # let Zenoh flush the undeclarations: peers see the token go
         if self._session is not None:
             session, self._session = self._session, None
             with contextlib.suppress(Exception):  # a stuck close must not keep the daemon alive
                 await asyncio.wait_for(asyncio.to_thread(session.close), 5.0)
-        if self._reader is not None:
-            self._reader.stop()
-            self._reader = None
-        if self._bus is not None:
-            with contextlib.suppress(Exception):
-                self._bus.shutdown()
-            self._bus = None
+        self._close_link()
         if self.firmware is not None:
             fw, self.firmware = self.firmware, None
             await fw.__aexit__(None, None, None)
         self.notifier.close()
 
-    # ------------------------------------------------------------------ CAN input (on the loop)
+    # ------------------------------------------------------------------ the bus link
+    def _open_link(self) -> None:
+        """Open the bus and start its reader. Raises LinkError (nothing is left open then)."""
+        bus = open_bus_from_section(self.config.can, self.protocol.can_filters())
+        reader = FrameReader(bus, self._on_frames, lambda exc: self._on_link_error(reader, exc))
+        try:
+            reader.start()
+        except BaseException:
+            with contextlib.suppress(Exception):
+                bus.shutdown()
+            raise
+        self._bus, self._reader, self._link_ok = bus, reader, True
+
+    def _close_link(self) -> None:
+        """Stop the reader, close the bus (twice is safe)."""
+        self._link_ok = False
+        reader, self._reader = self._reader, None
+        if reader is not None:
+            reader.stop()
+        bus, self._bus = self._bus, None
+        if bus is not None:
+            with contextlib.suppress(Exception):
+                bus.shutdown()
+
+    def _on_link_error(self, reader: FrameReader, exc: BaseException) -> None:
+        """The reader's error callback (on the loop): the link loop takes over."""
+        if reader is not self._reader or self._closed:
+            return  # a reader already replaced or a bridge on its way out
+        self._link_ok = False
+        self.core.on_link_down(f"CAN bus failed: {exc}")
+        self._link_failed.set()
+
+    async def _link_loop(self) -> None:
+        """Reopen a failed bus with capped exponential backoff and jitter; odometry resumes without a jump."""
+        while True:
+            await self._link_failed.wait()
+            delay = BACKOFF[0]
+            while True:
+                await asyncio.sleep(delay * (0.5 + random.random()))
+                self._close_link()
+                try:
+                    self._open_link()
+                except LinkError as exc:
+                    self.core.on_link_retry_failed(str(exc))
+                    delay = min(delay * 2, BACKOFF[1])
+                    continue
+                break
+            self._link_failed.clear()
+            self.core.on_link_up()
+
+    # ------------------------------------------------------------------ data in (on the loop)
     def _on_frames(self, batch: list[can.Message]) -> None:
-        on_frame, c = self.feedback.on_frame, self.counters
-        now = time.monotonic()
-        c.frames += len(batch)
-        for msg in batch:
-            if msg.is_error_frame:
-                c.error_frames += 1
-                continue
-            try:
-                step = on_frame(msg.arbitration_id | EXT_FLAG if msg.is_extended_id else msg.arbitration_id,
-                                msg.data, msg.timestamp, now)
-            except (FrameError, ImplausibleFeedback) as exc:
-                c.bad_frames[exc.reason] += 1
-                self.last_error = str(exc)
-                continue
-            c.feedback += 1
-            if step is not None:
-                self._on_step(step)
+        """The reader's callback: frames to the core, its odometry steps to the publisher."""
+        steps = self.core.on_frames(batch, time.monotonic())
+        if steps:
+            if self.config.control.publish_rate is None:
+                if self._publisher is not None:
+                    for step in steps:
+                        self._publisher.pose(step)
+            else:
+                self._pose_pending = steps[-1]
 
-    def _on_step(self, step: OdometryStep) -> None:
-        self.counters.poses += 1
-        if self.state is State.STARTING:
-            self._set_running()
-            if self._steer_idx:  # start the flip rule from where the wheels really point
-                self.gate.headings = np.array([self.estimator.wheels[i].steering for i in self._steer_idx])
-        if self._redundant:  # more measurements than degrees of freedom: check 3 can see a slipping wheel
-            self._slip_checks(step)
-        if self.config.control.publish_rate is None:
-            self._publish_pose(step)
-        else:
-            self._pose_pub_step = step
-
-    def _publish_pose(self, step: OdometryStep) -> None:
-        zio = self._zio
-        if zio is None:
-            return
-        p, t = step.pose, step.twist
-        if zio.pose_matched:
-            zio.pose.put(messages.encode_pose_json(step.stamp, step.seq, p.x, p.y, p.theta, t.vx, t.vy, t.wz))
-        if zio.odom_matched:  # the CDR encode is ~5 µs: skip it while nobody listens
-            zio.odom.put(self._odom_encoder.encode(step.stamp, p.x, p.y, p.theta, t.vx, t.vy, t.wz))
-
-    def _slip_checks(self, step: OdometryStep) -> None:
-        """Check 3 (residual) on every odometry step of a redundant drive; check 4 runs on the control tick."""
-        sc = self.config.safety
-        steering = self.estimator.steering if self._steer_idx else None
-        # unweighted: a wheel the odometry already ignores must keep being seen by the check
-        raw = step.raw_residual if step.raw_residual is not None else step.residual
-        flag = None if raw <= sc.residual.threshold else residual_check(
-            self.model, step.wheel_speeds, steering, raw, sc.residual.threshold)
-        self._set_flag("residual", flag)
-        if sc.residual.downweight:
-            w = None
-            if flag is not None and flag.wheel is not None:
-                w = np.ones(self.model.n_wheels)
-                w[self.model.wheel_names.index(flag.wheel)] = 0.0
-            self.estimator.weights = w
-
-    def _tracking_check(self, now: float) -> None:
-        """Check 4 (commanded vs measured), on the control tick: a check over a 0.5 s window needs no per-frame
-        rate, and the odometry step is the per-frame hot path. Only after odometry moved on since the last tick:
-        after a feedback loss the last measured speeds are stale and would look like a stall."""
-        poses = self.counters.poses
-        if poses == self._tracked_poses:
-            return
-        self._tracked_poses = poses
-        measured = [w.velocity for w in self.estimator.wheels]
-        tflags = self._tracking.update(now, self._commanded_list, measured)
-        self._set_flag("tracking", tflags[0] if tflags else None)
-
-    def _set_flag(self, check: str, flag: SlipFlag | None) -> None:
-        if flag is None:
-            self.flags.pop(check, None)
-            return
-        if check not in self.flags:
-            log.warning("slip check %s: %s", check, flag.detail)
-            self.counters.slip[check] += 1
-        self.flags[check] = flag
-        self.last_error = flag.detail
-
-    def _flagged_actions(self) -> tuple[Action, ...]:
-        sc = self.config.safety
-        return tuple({"residual": sc.residual.action, "tracking": sc.tracking.action}[c] for c in self.flags)
-
-    def _on_bus_error(self, exc: BaseException) -> None:
-        self._bus_ok = False
-        self._fault("bus", f"CAN bus failed: {exc}")
-        asyncio.get_running_loop().create_task(self._reconnect(), name="reconnect")
-
-    async def _reconnect(self) -> None:
-        """Reopen the bus with capped exponential backoff and jitter; odometry resumes without a jump."""
-        delay = 0.1
-        while not self._stop.is_set():
-            await asyncio.sleep(delay * (0.5 + random.random()))
-            if self._reader is not None:
-                self._reader.stop()
-            if self._bus is not None:
-                with contextlib.suppress(Exception):
-                    self._bus.shutdown()
-                self._bus = None
-            try:
-                self._open_bus()
-            except LinkError as exc:
-                self.last_error = str(exc)
-                delay = min(delay * 2, 2.0)
-                continue
-            self.feedback.rebaseline()
-            self.counters.reconnects += 1
-            self.fault_reasons.pop("bus", None)
-            log.warning("CAN bus reconnected")
-            return
-
-    # ------------------------------------------------------------------ Zenoh input (on the loop)
-    def _on_cmd_sample(self, item: tuple[bytes, str, bool, float]) -> None:
+    def _on_cmd_vel(self, item: tuple[bytes, str, bool, float]) -> None:
         payload, encoding, _delete, t = item
         if self._cmd_slot is not None:
-            self.counters.stale_commands = self._cmd_slot.replaced
-        caps = self.config.safety.commands
-        try:
-            cmd = messages.decode_cmd_vel(payload, encoding, max_bytes=caps.max_payload)
-        except messages.PayloadError as exc:
-            self.counters.bad_commands[exc.reason] += 1
-            self.last_error = f"cmd_vel: {exc}"
-            return
-        if max(abs(cmd.vx), abs(cmd.vy)) > caps.max_linear or abs(cmd.wz) > caps.max_angular:
-            self.counters.bad_commands["cap"] += 1
-            self.last_error = (f"cmd_vel: ({cmd.vx}, {cmd.vy}, {cmd.wz}) beyond the caps "
-                               f"{caps.max_linear} m/s, {caps.max_angular} rad/s")
-            return
-        twist = np.array([cmd.vx, cmd.vy, cmd.wz])
-        if self.config.safety.infeasible is Infeasible.REJECT and self.model.infeasibility(twist) > 1e-6:
-            # slip check 1 (feasibility), default action: reject; the previous command keeps its timeout
-            self.counters.refused_commands["infeasible"] += 1
-            self.last_error = (f"cmd_vel refused: ({cmd.vx}, {cmd.vy}, {cmd.wz}) violates the {self.model.name} "
-                               f"drive's sliding constraints")
-            return
-        self.counters.commands += 1
-        self._cmd, self._cmd_time = cmd, t
-        if self._immediate and self.state is State.RUNNING and not self._estop:
+            self.core.counters.stale_commands = self._cmd_slot.replaced
+        if self.core.on_cmd_vel(payload, encoding, t).wake:
             self._wake.set()
 
-    def _on_estop_sample(self, payload: bytes, encoding: str, delete: bool) -> None:
-        action = messages.EstopAction.ENGAGE if delete else messages.decode_estop(payload, encoding)
-        if action is messages.EstopAction.CLEAR:
-            if self._estop:
-                log.warning("e-stop cleared")
-            self._estop = False
-            self._cmd = None  # a command from before the e-stop must not resume motion
-            if self.state is State.ESTOP:
-                if self.estimator.seq:
-                    self._set_running()
-                else:
-                    self.state = State.STARTING
-            return
-        if not self._estop:
-            log.warning("e-stop engaged")
-            self.counters.estops += 1
-        self._estop = True
-        self.state = State.ESTOP
-        self._send_zero(estop=True)  # at once, not at the next control tick
+    def _on_estop(self, payload: bytes, encoding: str, delete: bool) -> None:
+        self._send(self.core.on_estop(payload, encoding, delete))
 
-    # ------------------------------------------------------------------ output
-    def _send(self, msgs: list[can.Message]) -> None:
-        if self._bus is None or not self._bus_ok:
+    # ------------------------------------------------------------------ data out
+    def _send(self, frames: list[can.Message]) -> None:
+        bus = self._bus
+        if not frames or bus is None or not self._link_ok:
             return
-        for m in msgs:
+        errors: list[str] = []
+        for m in frames:
             try:
-                send(self._bus, m)
-                self.counters.setpoint_frames += 1
+                send(bus, m)
             except LinkError as exc:
-                self.counters.send_errors += 1
-                self.last_error = str(exc)
+                errors.append(str(exc))
+        self.core.sent(len(frames) - len(errors), errors)
 
-    def _send_zero(self, estop: bool = False) -> None:
-        protocol = self.protocol
-        if protocol is None:
-            return
-        self.gate.reset()
-        self._commanded[:] = 0.0
-        self._commanded_list = [0.0] * self.model.n_wheels
-        frames: list[can.Message] = []
-        if estop:  # a rolling counter that moves, as on every other frame: a frozen host looks different
-            frames.extend(protocol.encode_estop(counter=self._estop_counter))
-            self._estop_counter = (self._estop_counter + 1) & 0xF
-        for i in range(self.model.n_wheels):
-            frames.extend(protocol.encode_setpoint(i, 0.0, None, counter=self._next_counter(i)))
-        self._send(frames)
-
-    def _set_running(self) -> None:
-        """Enter RUNNING: (re-)enable the drives (ODrive closed-loop control, amr_drive velocity mode)."""
-        self.state = State.RUNNING
-        self._enable(True)
-
-    def _enable(self, on: bool) -> None:
-        protocol = self.protocol
-        if protocol is None:
-            return
-        frames: list[can.Message] = []
-        for i in range(self.model.n_wheels):
-            frames.extend(protocol.encode_enable(i, on, counter=self._next_counter(i)))
-        self._send(frames)
-
-    def _send_setpoints(self, speeds: np.ndarray, steering: np.ndarray) -> None:
-        protocol = self.protocol
-        assert protocol is not None
-        frames: list[can.Message] = []
-        try:
-            k = 0
-            for i in range(self.model.n_wheels):
-                heading = None
-                if self.model.wheels[i].type is WheelType.STEERABLE:
-                    heading = float(steering[k])
-                    k += 1
-                frames.extend(protocol.encode_setpoint(i, float(speeds[i]), heading, counter=self._next_counter(i)))
-        except FrameError as exc:  # a setpoint the DBC cannot carry: stop rather than clip
-            self.counters.refused_commands["range"] += 1
-            self.last_error = f"setpoint refused: {exc}"
-            self._cmd = None
-            self._send_zero()
-            return
-        self._commanded[:] = speeds
-        self._commanded_list = [float(v) for v in speeds]
-        self._send(frames)
-
-    def _next_counter(self, i: int) -> int:
-        c = self._setpoint_counter[i]
-        self._setpoint_counter[i] = (c + 1) & 0xF
-        return c
-
-    def _fault(self, key: str, reason: str) -> None:
-        if key not in self.fault_reasons:
-            log.error("%s", reason)
-        self.fault_reasons[key] = reason
-        self.last_error = reason
-        if self.state is not State.ESTOP:
-            self.state = State.FAULT
-
-    def _check_faults(self, now: float) -> None:
-        ctl = self.config.control
-        for i in self._measured:
-            name = self.model.wheels[i].name
-            key = f"feedback:{name}"
-            if now - self._last_rx[i] > ctl.feedback_timeout:
-                self._fault(key, f"feedback timeout: no encoder frame from wheel '{name}' for "
-                                 f"{now - self._last_rx[i]:.2f} s")
-            else:
-                self.fault_reasons.pop(key, None)
-            if self._hb_expected[i]:
-                key = f"heartbeat:{name}"
-                if now - self._last_hb[i] > ctl.heartbeat_timeout:
-                    self._fault(key, f"heartbeat lost: drive of wheel '{name}'")
-                else:
-                    self.fault_reasons.pop(key, None)
-        if not self.fault_reasons and self.state is State.FAULT:
-            self._set_running()
+    def _refresh_snapshot(self) -> None:
+        if self._publisher is not None:
+            self._snapshot_rev = self.core.revision
+            self._publisher.snapshot(messages.encode_json(self.core.status()))
 
     # ------------------------------------------------------------------ tasks
     async def _control_loop(self) -> None:
-        period = 1.0 / self.config.control.control_rate
-        timeout = self.config.control.cmd_vel_timeout
-        protocol = self.protocol
-        assert protocol is not None
-        next_t = last_step = time.monotonic()
-        early = False  # this step was woken by a fresh command, between two ticks
+        period = self.core.period
+        next_t = time.monotonic()
+        early = False  # this tick was woken by a fresh command, between two scheduled ones
         while True:
             now = time.monotonic()
-            # the limiters get the time since the last step (an early step makes two short ones), capped at
-            # one period so a stalled loop does not earn a bigger jump
-            dt = min(max(now - last_step, 1e-4), period)
-            last_step = now
             self._control_beat = now
-            self._check_faults(now)
-            self._tracking_check(now)
-            cmd = self._cmd
-            if cmd is not None and timeout > 0 and now - self._cmd_time > timeout:
-                cmd = self._cmd = None  # cmd_vel_timeout: zero until a fresh command arrives
-            if self._estop:
-                self._send_zero(estop=True)
-            elif self.state is not State.RUNNING or cmd is None:
-                self._send_zero()
-            else:
-                out = self.gate.step(np.array([cmd.vx, cmd.vy, cmd.wz]), dt, flagged=self._flagged_actions())
-                self._last_notes = out.notes
-                if out.refused is not None:
-                    self.counters.refused_commands[out.refused.split(":")[0]] += 1
-                    self.last_error = f"command refused: {out.refused}"
-                    self._cmd = None
-                self._send_setpoints(out.wheel_speeds, out.steering)
+            # the core gets the tick's scheduled time (equal steps for the limiters), an early one its real time
+            self._send(self.core.tick(now if early else next_t))
+            if self.core.revision != self._snapshot_rev:  # a state change: queries see it at once
+                self._refresh_snapshot()
             if not early:
                 next_t += period
             delay = next_t - time.monotonic()
@@ -514,7 +351,7 @@ class Bridge:
     async def _wait_tick(self, delay: float, *, allow_wake: bool) -> bool:
         """Sleep until the next tick; True if a fresh command woke the loop first (at most once per tick,
         so a command burst does not turn into a setpoint burst)."""
-        if not (self._immediate and allow_wake):
+        if not (self.core.immediate_commands and allow_wake):
             await asyncio.sleep(delay)
             return False
         self._wake.clear()
@@ -526,17 +363,9 @@ class Bridge:
         return True
 
     async def _heartbeat_loop(self) -> None:
-        protocol = self.protocol
-        assert protocol is not None
         period = 1.0 / self.config.control.heartbeat_rate
         while True:
-            running = self.state is State.RUNNING
-            try:  # amr_drive: a drive only drives while the host says OPERATIONAL
-                frames = protocol.encode_heartbeat("OPERATIONAL" if running else "STANDBY", self._hb_counter)
-            except FrameError:  # a custom DBC without those names: amr_drive's numbers
-                frames = protocol.encode_heartbeat(2 if running else 1, self._hb_counter)
-            self._hb_counter = (self._hb_counter + 1) & 0xF
-            self._send(frames)
+            self._send(self.core.heartbeat())
             await asyncio.sleep(period)
 
     async def _publish_loop(self) -> None:
@@ -544,9 +373,9 @@ class Bridge:
         if rate is None:
             return
         while True:
-            step, self._pose_pub_step = self._pose_pub_step, None
-            if step is not None:
-                self._publish_pose(step)
+            step, self._pose_pending = self._pose_pending, None
+            if step is not None and self._publisher is not None:
+                self._publisher.pose(step)
             await asyncio.sleep(1.0 / rate)
 
     async def _status_loop(self) -> None:
@@ -555,16 +384,17 @@ class Bridge:
         last_frames = 0
         while True:
             await asyncio.sleep(period)
-            if self._zio is not None:
-                self._zio.status.put(messages.encode_json(self.status_dict()))
-                self._zio.wheels.put(messages.encode_json(self.wheels_dict()))
             now = time.monotonic()
+            core = self.core
+            if self._publisher is not None:
+                self._snapshot_rev = core.revision
+                self._publisher.status(messages.encode_json(core.status()), messages.encode_json(core.wheels(now)))
             if now - last_line >= 1.0:  # once a second: the console line and systemd's STATUS=
-                rate = (self.counters.frames - last_frames) / (now - last_line)
-                last_line, last_frames = now, self.counters.frames
-                p = self.estimator.pose
+                rate = (core.counters.frames - last_frames) / (now - last_line)
+                last_line, last_frames = now, core.counters.frames
+                p = core.estimator.pose
                 line = (f"pose x={p.x:+.3f} m y={p.y:+.3f} m θ={p.theta:+.3f} rad | {rate:.0f} frames/s | "
-                        f"{self.state.value}" + (f" | {self.last_error}" if self.state is State.FAULT else ""))
+                        f"{core.state.value}" + (f" | {core.last_error}" if core.state is State.FAULT else ""))
                 self.notifier.status(line)
                 if self.status_line is not None:
                     self.status_line(line)
@@ -579,35 +409,3 @@ class Bridge:
             if time.monotonic() - self._control_beat < limit:
                 self.notifier.watchdog()
             await asyncio.sleep(interval)
-
-    # ------------------------------------------------------------------ observability
-    def status_dict(self) -> dict[str, Any]:
-        return {
-            "state": self.state.value,
-            "robot": self.config.robot.name,
-            "drive": self.model.name,
-            "counters": self.counters.as_dict(),
-            "last_error": self.last_error,
-            "faults": dict(self.fault_reasons),
-            "checks": {"estop": self._estop,
-                       "feedback_ok": not any(k.startswith("feedback") for k in self.fault_reasons),
-                       "heartbeat_ok": not any(k.startswith("heartbeat") for k in self.fault_reasons),
-                       "bus_ok": self._bus_ok,
-                       "slip": {c: {"wheel": f.wheel, "value": f.value, "detail": f.detail}
-                                for c, f in self.flags.items()},
-                       "command_path": list(self._last_notes)},
-        }
-
-    def wheels_dict(self) -> list[dict[str, Any]]:
-        now = time.monotonic()
-        out = []
-        for i, (w, s) in enumerate(zip(self.model.wheels, self.estimator.wheels, strict=True)):
-            age = now - self._last_rx[i]
-            out.append({"name": w.name, "speed": s.velocity, "position": s.position,
-                        "steering": s.steering if w.type is WheelType.STEERABLE else None,
-                        "age": age if math.isfinite(age) else None, "status": s.status})
-        return out
-
-    @property
-    def pose(self):
-        return self.estimator.pose

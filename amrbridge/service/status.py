@@ -1,4 +1,16 @@
-"""The bridge's observable state: lifecycle state, counters and the last error (for ``…/status``)."""
+"""The bridge's observable state: lifecycle state and why it changed, faults, counters (for ``…/status``).
+
+States and the transitions the core makes (``BridgeCore._set_state`` is the only place that assigns one)::
+
+    from                        reason          to
+    stopped                     START           starting
+    starting                    FEEDBACK        running     (the first odometry step)
+    starting, running, fault    FAULT           fault       (in estop a fault is recorded, the state stays)
+    fault                       RECOVERED       running     (starting if no odometry step came yet)
+    starting, running, fault    ESTOP           estop
+    estop                       ESTOP_CLEARED   fault if a fault is still raised, else as RECOVERED
+    any                         SHUTDOWN        stopped
+"""
 
 from __future__ import annotations
 
@@ -11,9 +23,39 @@ from typing import Any
 class State(Enum):
     STARTING = "starting"  # waiting for the first complete set of wheel feedback
     RUNNING = "running"
-    FAULT = "fault"  # feedback or heartbeat lost, bus error: setpoints are zero
+    FAULT = "fault"  # feedback or heartbeat lost, bus error, latched slip stop: setpoints are zero
     ESTOP = "estop"  # latched emergency stop: zero setpoints + e-stop frames until cleared
     STOPPED = "stopped"
+
+
+class Reason(Enum):
+    """Why the state changed (the last one is in ``…/status`` as ``state_reason``)."""
+
+    START = "start"  # the bridge started: waiting for feedback
+    FEEDBACK = "feedback"  # the first complete set of wheel feedback: odometry runs
+    FAULT = "fault"  # a fault was raised (which: ``faults``)
+    RECOVERED = "recovered"  # every fault cleared
+    ESTOP = "estop"  # an e-stop sample arrived
+    ESTOP_CLEARED = "estop_cleared"  # {"clear": true}
+    SHUTDOWN = "shutdown"  # the bridge is stopping
+
+
+class Fault(Enum):
+    """What keeps the bridge in ``fault`` (a fault is keyed by its kind and the wheel or check it names)."""
+
+    FEEDBACK = "feedback"  # no encoder frame from a wheel for control.feedback_timeout
+    HEARTBEAT = "heartbeat"  # no drive heartbeat for control.heartbeat_timeout
+    BUS = "bus"  # the CAN bus failed; the link is being reopened
+    SLIP = "slip"  # a slip check with action stop, latched (safety.*.hold)
+
+
+@dataclass(frozen=True)
+class FaultKey:
+    kind: Fault
+    name: str | None = None  # the wheel (feedback, heartbeat) or the check (slip); None for the bus
+
+    def __str__(self) -> str:
+        return self.kind.value if self.name is None else f"{self.kind.value}:{self.name}"
 
 
 @dataclass

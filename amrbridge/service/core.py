@@ -1,0 +1,401 @@
+"""The bridge's decisions as a pure state machine: no asyncio, no clock, no I/O (``now`` is an argument).
+
+Inputs and what comes out (the shell, ``service/bridge.py``, only moves these between the bus, Zenoh and
+the clock)::
+
+    start(now)                              → state starting; timeouts count from now
+    on_frames(batch, now)                   → odometry steps (to publish); counters, slip check 3
+    on_cmd_vel(payload, encoding, now)      → Verdict: admitted command, refusal or bad payload; wake?
+    on_estop(payload, encoding, delete)     → frames to send at once (e-stop) or none (clear)
+    on_link_down(detail) / on_link_up()     → fault bus / recovered; odometry re-baselined
+    tick(now)                               → frames of this control tick (enable, setpoints, e-stop)
+    heartbeat()                             → the host heartbeat frames
+    zero_frames() / disable_frames()        → what goes out on shutdown; shutdown() → state stopped
+    status() / wheels(now)                  → the …/status and …/wheels documents
+
+``now`` is monotonic time [s]: the receive time for frames and commands, the tick's scheduled time for
+``tick`` (so the limiters see equal steps; an early tick for a fresh command passes its real time).
+
+The state is a function of facts — started, e-stop latched, faults raised, odometry seen — and
+:meth:`BridgeCore._update_state` is the one place that derives and assigns it, with a :class:`Reason`
+(transition table in ``service/status.py``). A slip check with action ``stop`` is a fault that latches
+(``safety.StopLatch``): the state stays ``fault`` until a clear, or the check has passed for
+``safety.<check>.hold`` seconds.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import typing
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from amrbridge import messages
+from amrbridge.can.protocol import EXT_FLAG, FrameError, Protocol
+from amrbridge.config import Config
+from amrbridge.estimator import ImplausibleFeedback, OdometryStep
+from amrbridge.feedback import FeedbackPipeline
+from amrbridge.kinematics.wheels import WheelType
+from amrbridge.safety import Action, Refused, SlipFlag, StopLatch, TrackingCheck, redundancy, residual_check
+from amrbridge.service.command_path import CommandPath
+from amrbridge.service.status import Counters, Fault, FaultKey, Reason, State
+
+log = logging.getLogger(__name__)
+
+NO_STEPS: tuple[OdometryStep, ...] = ()
+BUS = FaultKey(Fault.BUS)
+
+
+class Frame(typing.Protocol):
+    """A received CAN frame as the core reads it (python-can's Message has these attributes)."""
+
+    arbitration_id: int
+    is_extended_id: bool
+    is_error_frame: bool
+    data: bytes | bytearray
+    timestamp: float
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The core's answer to one cmd_vel sample."""
+
+    command: messages.Command | None = None  # admitted: the newest command from now on
+    refused: Refused | None = None  # decoded, refused by admission (the previous command stays)
+    bad: str | None = None  # did not decode (``messages.PayloadError.reason``)
+    wake: bool = False  # act on it now, before the next tick (control.immediate_commands)
+
+
+class BridgeCore:
+    def __init__(self, config: Config, protocol: Protocol) -> None:
+        self.config = config
+        self.model = model = config.drive.model
+        self.protocol = protocol
+        ctl = config.control
+        self.period = 1.0 / ctl.control_rate
+        self.feedback = FeedbackPipeline(protocol, model, integration=config.drive.odometry.integration,
+                                         max_speed=ctl.max_feedback_speed)
+        self.estimator = self.feedback.estimator
+        self.path = CommandPath(config, protocol)
+        self.counters = Counters()
+        self.state = State.STOPPED
+        self.reason: Reason | None = None  # why the state last changed
+        self.revision = 0  # bumped on every state change (the shell refreshes its status snapshot)
+        self.faults: dict[FaultKey, str] = {}
+        self.flags: dict[str, SlipFlag] = {}  # slip checks flagged (or latched) right now, by check name
+        self.last_error: str | None = None
+        self.estop = False
+        self.command: messages.Command | None = None
+        # a fresh command is acted on at once, unless a jerk limit needs equal steps
+        self.immediate_commands = ctl.immediate_commands and not config.limits.jerk_limited
+        self._cmd_time = -math.inf
+        self._started = False
+        self._enabled = False  # the drives were told to enable since the state last became running
+        self._last_tick: float | None = None
+        self._hb_counter = 0
+        self._steer_idx = model.steer_indices
+        self._measured = [i for i, w in enumerate(model.wheels)
+                          if w.measured and w.type not in (WheelType.CASTOR, WheelType.SPHERICAL)]
+        self._fb_keys = [FaultKey(Fault.FEEDBACK, w.name) for w in model.wheels]
+        self._hb_keys = [FaultKey(Fault.HEARTBEAT, w.name) for w in model.wheels]
+        self._redundant = redundancy(model) > 0  # more measurements than degrees of freedom: check 3 sees slip
+        sc = config.safety
+        self._actions = {"residual": sc.residual.action, "tracking": sc.tracking.action}
+        self._latches = {c: StopLatch(s.hold) for c, s in (("residual", sc.residual), ("tracking", sc.tracking))
+                         if s.action is Action.STOP}
+        self._tracking = TrackingCheck(model.wheel_names, sc.tracking.tolerance, sc.tracking.window,
+                                       sc.tracking.acceleration)
+        self._tracked_poses = 0  # counters.poses when the tracking check last ran
+
+    # ------------------------------------------------------------------ the state (one place)
+    def _update_state(self, reason: Reason) -> None:
+        if not self._started:
+            target = State.STOPPED
+        elif self.estop:
+            target = State.ESTOP
+        elif self.faults:
+            target = State.FAULT
+        else:
+            target = State.RUNNING if self.counters.poses else State.STARTING
+        if target is self.state:
+            return
+        log.log(logging.WARNING if target in (State.FAULT, State.ESTOP) else logging.INFO,
+                "state %s → %s (%s)", self.state.value, target.value, reason.value)
+        self.state, self.reason = target, reason
+        self.revision += 1
+        if target is not State.RUNNING:
+            self._enabled = False  # re-enable the drives when running again
+
+    def _raise(self, key: FaultKey, detail: str) -> None:
+        if key not in self.faults:
+            log.error("%s", detail)
+        self.faults[key] = detail
+        self.last_error = detail
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self, now: float) -> None:
+        """The bus and Zenoh are up: wait for feedback; the feedback and heartbeat timeouts count from ``now``."""
+        self.feedback.restart_clocks(now)
+        self._started = True
+        self._update_state(Reason.START)
+
+    def shutdown(self) -> None:
+        self._started = False
+        self._update_state(Reason.SHUTDOWN)
+
+    def zero_frames(self) -> list[Any]:
+        return self.path.zero()
+
+    def disable_frames(self) -> list[Any]:
+        return self.path.enable(False)
+
+    # ------------------------------------------------------------------ CAN input
+    def on_frames(self, batch: list[Frame], now: float) -> list[OdometryStep] | tuple[OdometryStep, ...]:
+        """Received frames (``now`` their receive time); returns the odometry steps they completed."""
+        on_frame, c = self.feedback.on_frame, self.counters
+        steps: list[OdometryStep] | None = None
+        c.frames += len(batch)
+        for msg in batch:
+            if msg.is_error_frame:
+                c.error_frames += 1
+                continue
+            try:
+                step = on_frame(msg.arbitration_id | EXT_FLAG if msg.is_extended_id else msg.arbitration_id,
+                                msg.data, msg.timestamp, now)
+            except (FrameError, ImplausibleFeedback) as exc:
+                c.bad_frames[exc.reason] += 1
+                self.last_error = str(exc)
+                continue
+            c.feedback += 1
+            if step is not None:
+                self._on_step(step, now)
+                if steps is None:
+                    steps = [step]
+                else:
+                    steps.append(step)
+        return NO_STEPS if steps is None else steps
+
+    def _on_step(self, step: OdometryStep, now: float) -> None:
+        c = self.counters
+        c.poses += 1
+        if c.poses == 1:
+            if self._steer_idx:  # start the flip rule from where the wheels really point
+                self.path.set_headings(self.estimator.steering)
+            self._update_state(Reason.FEEDBACK)
+        if self._redundant:
+            self.check_residual(step, now)
+
+    def check_residual(self, step: OdometryStep, now: float) -> None:
+        """Slip check 3 for one odometry step (``on_frames`` runs it on every step of a redundant drive;
+        check 4 runs on the tick)."""
+        sc = self.config.safety
+        steering = self.estimator.steering if self._steer_idx else None
+        # unweighted: a wheel the odometry already ignores must keep being seen by the check
+        raw = step.raw_residual if step.raw_residual is not None else step.residual
+        flag = None if raw <= sc.residual.threshold else residual_check(
+            self.model, step.wheel_speeds, steering, raw, sc.residual.threshold)
+        self._slip("residual", flag, now)
+        if sc.residual.downweight:
+            w = None
+            if flag is not None and flag.wheel is not None:
+                w = np.ones(self.model.n_wheels)
+                w[self.model.wheel_names.index(flag.wheel)] = 0.0
+            self.estimator.weights = w
+
+    def _tracking_check(self, now: float) -> None:
+        """Check 4 (commanded vs measured), on the control tick, and only after odometry moved on: after a
+        feedback loss the last measured speeds are stale and would look like a stall."""
+        poses = self.counters.poses
+        if poses == self._tracked_poses:
+            return
+        self._tracked_poses = poses
+        measured = [w.velocity for w in self.estimator.wheels]
+        tflags = self._tracking.update(now, self.path.commanded, measured)
+        self._slip("tracking", tflags[0] if tflags else None, now)
+
+    def _slip(self, check: str, flag: SlipFlag | None, now: float) -> None:
+        """A slip check's verdict; with action stop through its latch, as a fault."""
+        latch = self._latches.get(check)
+        if latch is not None:
+            flag = latch.update(now, flag)
+        if flag is None:
+            self.flags.pop(check, None)
+        else:
+            if check not in self.flags:
+                log.warning("slip check %s: %s", check, flag.detail)
+                self.counters.slip[check] += 1
+            self.flags[check] = flag
+            self.last_error = flag.detail
+        if latch is not None:
+            key = FaultKey(Fault.SLIP, check)
+            if flag is not None:
+                self._raise(key, f"slip check {check} (action stop, latched): {flag.detail}")
+                self._update_state(Reason.FAULT)
+            elif self.faults.pop(key, None) is not None:
+                self._update_state(Reason.RECOVERED)
+
+    # ------------------------------------------------------------------ Zenoh input
+    def on_cmd_vel(self, payload: bytes, encoding: str, now: float) -> Verdict:
+        """One cmd_vel sample received at ``now``: decoded, validated, admitted (or not)."""
+        try:
+            cmd = messages.decode_cmd_vel(payload, encoding, max_bytes=self.config.safety.commands.max_payload)
+        except messages.PayloadError as exc:
+            self.counters.bad_commands[exc.reason] += 1
+            self.last_error = f"cmd_vel: {exc}"
+            return Verdict(bad=exc.reason)
+        refused = self.path.admit(np.array([cmd.vx, cmd.vy, cmd.wz]))
+        if refused is not None:  # slip check 1 (feasibility) or a cap; the previous command keeps its timeout
+            self.counters.refused_commands[refused.reason.value] += 1
+            self.last_error = f"cmd_vel refused: {refused}"
+            return Verdict(refused=refused)
+        self.counters.commands += 1
+        self.command, self._cmd_time = cmd, now
+        return Verdict(command=cmd, wake=self.immediate_commands and self.state is State.RUNNING)
+
+    def on_estop(self, payload: bytes, encoding: str, delete: bool) -> list[Any]:
+        """Any sample engages the latched e-stop (frames to send at once); only ``{"clear": true}`` clears it,
+        and with it every latched slip stop. A clear also drops the current command: nothing from before
+        resumes motion."""
+        action = messages.EstopAction.ENGAGE if delete else messages.decode_estop(payload, encoding)
+        if action is messages.EstopAction.CLEAR:
+            self.estop = False
+            self.command = None
+            for check, latch in self._latches.items():
+                latch.clear()
+                self.flags.pop(check, None)
+                self.faults.pop(FaultKey(Fault.SLIP, check), None)
+            self._update_state(Reason.ESTOP_CLEARED)
+            return []
+        if not self.estop:
+            self.counters.estops += 1
+        self.estop = True
+        self._update_state(Reason.ESTOP)
+        return self.path.zero(estop=True)  # at once, not at the next control tick
+
+    # ------------------------------------------------------------------ the link
+    def on_link_down(self, detail: str) -> None:
+        self._raise(BUS, detail)
+        self._update_state(Reason.FAULT)
+
+    def on_link_retry_failed(self, detail: str) -> None:
+        self.last_error = detail
+
+    def on_link_up(self) -> None:
+        """The bus is open again: counters and wheel baselines forgotten, odometry resumes without a jump."""
+        self.feedback.rebaseline()
+        self.counters.reconnects += 1
+        self.faults.pop(BUS, None)
+        log.warning("CAN bus reconnected")
+        self._update_state(Reason.RECOVERED)
+
+    def sent(self, frames: int, errors: list[str]) -> None:
+        """The shell's report of a send: ``frames`` on the bus, ``errors`` for those that failed."""
+        self.counters.setpoint_frames += frames
+        if errors:
+            self.counters.send_errors += len(errors)
+            self.last_error = errors[-1]
+
+    # ------------------------------------------------------------------ output
+    def tick(self, now: float) -> list[Any]:
+        """One control tick at ``now``: timeouts, check 4, the cmd_vel timeout, and the frames to send."""
+        last, self._last_tick = self._last_tick, now
+        # the limiters get the time since the last tick (an early tick makes two short ones), capped at one
+        # period so a stalled loop does not earn a bigger jump
+        dt = self.period if last is None else min(max(now - last, 1e-4), self.period)
+        self._check_timeouts(now)
+        self._tracking_check(now)
+        cmd = self.command
+        timeout = self.config.control.cmd_vel_timeout
+        if cmd is not None and timeout > 0 and now - self._cmd_time > timeout:
+            cmd = self.command = None  # zero until a fresh command arrives
+        frames: list[Any] = []
+        running = self.state is State.RUNNING
+        if running and not self._enabled:
+            frames.extend(self.path.enable(True))
+            self._enabled = True
+        if self.estop:
+            frames.extend(self.path.zero(estop=True))
+        elif not running or cmd is None:
+            frames.extend(self.path.zero())
+        else:
+            step = self.path.step(np.array([cmd.vx, cmd.vy, cmd.wz]), dt, flagged=self._flagged_actions())
+            if step.refused is not None:
+                self.counters.refused_commands[step.refused.reason.value] += 1
+                self.last_error = f"command refused: {step.refused}"
+                self.command = None
+            frames.extend(step.frames)
+        return frames
+
+    def _flagged_actions(self) -> tuple[Action, ...]:
+        return tuple(self._actions[c] for c in self.flags)
+
+    def _check_timeouts(self, now: float) -> None:
+        ctl = self.config.control
+        fb = self.feedback
+        for i in self._measured:
+            name = self.model.wheels[i].name
+            age = now - fb.last_rx[i]
+            if age > ctl.feedback_timeout:
+                self._raise(self._fb_keys[i], f"feedback timeout: no encoder frame from wheel '{name}' for "
+                                              f"{age:.2f} s")
+            else:
+                self.faults.pop(self._fb_keys[i], None)
+            if fb.heartbeat_expected[i]:
+                if now - fb.last_hb[i] > ctl.heartbeat_timeout:
+                    self._raise(self._hb_keys[i], f"heartbeat lost: drive of wheel '{name}'")
+                else:
+                    self.faults.pop(self._hb_keys[i], None)
+        self._update_state(Reason.FAULT if self.faults else Reason.RECOVERED)
+
+    def heartbeat(self) -> list[Any]:
+        """The host heartbeat (amr_drive: a drive only drives while the host says OPERATIONAL)."""
+        running = self.state is State.RUNNING
+        counter, self._hb_counter = self._hb_counter, (self._hb_counter + 1) & 0xF
+        try:
+            return self.protocol.encode_heartbeat("OPERATIONAL" if running else "STANDBY", counter)
+        except FrameError:  # a custom DBC without those names: amr_drive's numbers
+            return self.protocol.encode_heartbeat(2 if running else 1, counter)
+
+    # ------------------------------------------------------------------ observability
+    @property
+    def commanded(self) -> tuple[float, ...]:
+        """Wheel speeds last put in setpoint frames [rad/s] (all 0 while stopped)."""
+        return self.path.commanded
+
+    @property
+    def fault_reasons(self) -> dict[str, str]:
+        """The faults raised right now, keyed ``kind:name`` (as in …/status)."""
+        return {str(k): v for k, v in self.faults.items()}
+
+    def status(self) -> dict[str, Any]:
+        kinds = {k.kind for k in self.faults}
+        return {
+            "state": self.state.value,
+            "state_reason": None if self.reason is None else self.reason.value,
+            "robot": self.config.robot.name,
+            "drive": self.model.name,
+            "counters": self.counters.as_dict(),
+            "last_error": self.last_error,
+            "faults": self.fault_reasons,
+            "checks": {"estop": self.estop,
+                       "feedback_ok": Fault.FEEDBACK not in kinds,
+                       "heartbeat_ok": Fault.HEARTBEAT not in kinds,
+                       "bus_ok": BUS not in self.faults,
+                       "slip": {c: {"wheel": f.wheel, "value": f.value, "detail": f.detail,
+                                    "latched": c in self._latches}
+                                for c, f in self.flags.items()},
+                       "command_path": list(self.path.notes)},
+        }
+
+    def wheels(self, now: float) -> list[dict[str, Any]]:
+        out = []
+        last_rx = self.feedback.last_rx
+        for i, (w, s) in enumerate(zip(self.model.wheels, self.estimator.wheels, strict=True)):
+            age = now - last_rx[i]
+            out.append({"name": w.name, "speed": s.velocity, "position": s.position,
+                        "steering": s.steering if w.type is WheelType.STEERABLE else None,
+                        "age": float(age) if math.isfinite(age) else None, "status": s.status})
+        return out
