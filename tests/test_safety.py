@@ -211,3 +211,14 @@ def test_tracking_check_allows_a_healthy_spin_up():
     tc.reset()
     flags = [f for k in range(150) for f in tc.update(k * 0.01, np.array([20.0]), np.array([0.0]))]
     assert flags and flags[0].wheel == "w"
+
+
+def test_residual_check_does_not_name_a_wheel_when_two_removals_explain_it():
+    # CROMSCI, all headings 0, w2 reads 0 while w1 and w3 read 3 rad/s: without w2 the others agree on
+    # vx = 0.3 m/s; without w1, w2 and w3 agree too (on vx 0.15, vy 0.087, wz 0.433: a turn about a point
+    # off the robot). Both removals leave only rounding noise: a tie, so no wheel is named.
+    model = drives.steered(0.1, 0.4)
+    speeds, steering = np.array([3.0, 0.0, 3.0]), np.zeros(3)
+    res = model.forward(speeds, steering).residual
+    flag = residual_check(model, speeds, steering, res, 0.05)
+    assert flag is not None and flag.wheel is None

@@ -54,8 +54,10 @@ def residual_check(model: DriveModel, speeds: np.ndarray, steering: np.ndarray |
         left_out[i] = model.forward(speeds, steering, weights=w).residual
     best = int(np.argmin(left_out))
     others = np.delete(left_out, best)
-    # named only when leaving this one wheel out explains the residual clearly better than any other
-    if left_out[best] <= threshold and (others.size == 0 or left_out[best] < 0.25 * float(others.min())):
+    # named only when leaving this one wheel out explains the residual clearly better than any other; two
+    # removals that both leave rounding noise (3e-17 vs 1e-16 m/s) are a tie, not a culprit
+    second = float(others.min()) if others.size else math.inf
+    if left_out[best] <= threshold and second > 1e-6 * residual and left_out[best] < 0.25 * second:
         name = model.wheels[best].name
         return SlipFlag("residual", name, residual,
                         f"wheel '{name}' disagrees with the others: residual {residual:.3f} m/s")
@@ -129,29 +131,34 @@ class StopLatch:
     """A slip check with action ``stop`` latches: once it has flagged, the flag (and the stop) holds
 
     - until :meth:`clear` (the operator's ``{"clear": true}``), always; and
-    - with ``hold`` set, also until the check has passed for ``hold`` seconds without interruption.
+    - with ``hold`` set, also until the check has passed for ``hold`` seconds without interruption: every
+      evaluation passing, none more than ``max_gap`` apart (time without feedback is not evidence that the
+      fault went away; a longer gap starts the count again).
 
     Why a latch: stopping makes the evidence go away (a locked wheel commanded to 0 reads 0, a slipping one
     stops spinning), so an unlatched stop let the robot go again at once, trip again after the check's
-    window, and pivot about the locked wheel in bursts. A pass only counts when the check was evaluated
-    (``update`` called): time without feedback is not evidence that the fault cleared.
+    window, and pivot about the locked wheel in bursts.
     """
 
-    def __init__(self, hold: float | None) -> None:
+    def __init__(self, hold: float | None, max_gap: float = math.inf) -> None:
         self.hold = hold
+        self.max_gap = max_gap
         self.flag: SlipFlag | None = None  # what tripped the latch (names the wheel), None when released
-        self._passing_since: float | None = None
+        self._last: float | None = None  # the previous evaluation while latched
+        self._passed = 0.0  # passing time since the last failing evaluation (or the last gap) [s]
 
     def update(self, now: float, flag: SlipFlag | None) -> SlipFlag | None:
         """One evaluation of the check at ``now`` [s]; returns the latched flag (None: released)."""
         if flag is not None:
-            self.flag, self._passing_since = flag, None
+            self.flag, self._passed = flag, 0.0
         elif self.flag is not None and self.hold is not None:
-            if self._passing_since is None:
-                self._passing_since = now
-            if now - self._passing_since >= self.hold:
+            gap = math.inf if self._last is None else now - self._last
+            self._passed = self._passed + gap if 0.0 <= gap <= self.max_gap else 0.0
+            if self._passed >= self.hold:
                 self.clear()
+                return None
+        self._last = now
         return self.flag
 
     def clear(self) -> None:
-        self.flag, self._passing_since = None, None
+        self.flag, self._last, self._passed = None, None, 0.0

@@ -104,8 +104,9 @@ class BridgeCore:
         self._redundant = redundancy(model) > 0  # more measurements than degrees of freedom: check 3 sees slip
         sc = config.safety
         self._actions = {"residual": sc.residual.action, "tracking": sc.tracking.action}
-        self._latches = {c: StopLatch(s.hold) for c, s in (("residual", sc.residual), ("tracking", sc.tracking))
-                         if s.action is Action.STOP}
+        # a latched stop counts passing time only while feedback flows (gaps up to the feedback timeout)
+        self._latches = {c: StopLatch(s.hold, ctl.feedback_timeout)
+                         for c, s in (("residual", sc.residual), ("tracking", sc.tracking)) if s.action is Action.STOP}
         self._tracking = TrackingCheck(model.wheel_names, sc.tracking.tolerance, sc.tracking.window,
                                        sc.tracking.acceleration)
         self._tracked_poses = 0  # counters.poses when the tracking check last ran
