@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import json
 import time
@@ -13,6 +14,7 @@ import pytest
 import zenoh
 
 from amrbridge import Bridge
+from amrbridge.can.protocol import FrameError
 from amrbridge.service import State
 from amrbridge.transport.zenoh_config import loopback_config
 from tests.helpers import ROOT, free_port, test_config
@@ -165,3 +167,58 @@ async def test_cmd_vel_timeout_zeroes_within_timeout_plus_a_period(timeout):
         finally:
             bridge.stop()
             await runner
+
+
+async def test_a_stop_for_a_locked_wheel_latches_until_a_clear():
+    # The case: --lock-wheel left, tracking action stop (the default), commanded straight on: before,
+    # it went stop → clear → go three times in 2 s and pivoted 100° about the locked wheel. Now the first trip
+    # latches: one stretch of motion (the 0.5 s window and the spin-up: ~0.6 s of 0.6 rad/s pivoting about
+    # the left wheel, right wheel 0.3 m/s over 0.5 m), then zero setpoints for the rest of 3 s of commands.
+    port = free_port()
+    cfg = with_sim(test_config(port=port), lock_wheel="left")
+    protocol = None
+    speeds: list[tuple[float, float]] = []  # (arrival, right wheel setpoint)
+    async with Bridge(cfg, simulate=True) as bridge:
+        protocol = bridge.protocol
+        watch = can.Bus(interface="virtual", channel=cfg.can.channel)
+        runner = asyncio.create_task(bridge.run())
+        try:
+            await wait_for(lambda: bridge.state is State.RUNNING, 15, "running")
+            theta0 = bridge.firmware.truth_pose.theta
+            drive = asyncio.create_task(command(bridge, port, (0.3, 0.0, 0.0), 3.0))
+            while not drive.done():
+                m = await asyncio.to_thread(watch.recv, 0.1)
+                if m is None:
+                    continue
+                with contextlib.suppress(FrameError):
+                    wheel, speed, _ = protocol.decode_setpoint(m)
+                    if wheel == 1 and speed is not None:
+                        speeds.append((time.monotonic(), speed))
+            await drive
+            status = bridge.status_dict()
+            turned = bridge.firmware.truth_pose.theta - theta0
+            await command_clear(bridge, port)
+            await wait_for(lambda: bridge.state is State.RUNNING, 5, "the clear")
+        finally:
+            watch.shutdown()
+            bridge.stop()
+            await runner
+    moving = [k for k, (_, s) in enumerate(speeds) if s != 0.0]
+    assert moving, "never drove"
+    assert moving == list(range(moving[0], moving[-1] + 1)), "went again after the stop"
+    assert speeds[-1][0] - speeds[moving[-1]][0] > 1.5  # and stayed stopped while the commands went on
+    assert abs(turned) < 0.8, turned  # one short pivot (~0.35 rad), not 100° (1.75 rad)
+    assert status["state"] == "fault" and "slip:tracking" in status["faults"]
+    assert status["checks"]["slip"]["tracking"]["wheel"] == "left" and status["checks"]["slip"]["tracking"]["latched"]
+    assert status["counters"]["slip"]["tracking"] == 1
+
+
+async def command_clear(bridge: Bridge, port: int) -> None:
+    session = await asyncio.to_thread(zenoh.open, loopback_config("client", connect=[f"tcp/127.0.0.1:{port}"]))
+    try:
+        pub = session.declare_publisher(f"{bridge.config.key_prefix}/estop")
+        pub.put(b'{"clear": true}')
+        await asyncio.sleep(0.2)
+        pub.undeclare()
+    finally:
+        await asyncio.to_thread(session.close)
