@@ -51,8 +51,11 @@ def demo_config_text(drive: str, channel: str, port: int) -> str:
 
 def legs(model, speed: float, size: float) -> list[tuple[str, tuple[float, float, float], float]]:
     """(name, twist, seconds) for a square and a figure eight that this drive can follow."""
-    rotate_in_place = model.infeasibility([0.0, 0.0, 1.0]) < 1e-9
-    can_rotate = model.infeasibility([1.0, 0.0, 1.0]) < 1e-9
+    from amrbridge.kinematics.tolerance import Feasibility
+
+    feasible = Feasibility(model).feasible  # the bridge's own rule: what it admits, the demo may command
+    rotate_in_place = feasible([0.0, 0.0, 1.0])
+    can_rotate = feasible([1.0, 0.0, 1.0])
     side = size / speed
     out: list[tuple[str, tuple[float, float, float], float]] = []
     if not can_rotate:  # synchro: translate along the square and two circles
