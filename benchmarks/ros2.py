@@ -1,8 +1,9 @@
 """ROS 2 topics: the CPU each pose costs to publish odom, tf and joint_states (rmw_zenoh format) on top of today's
 pose JSON + ``amr/<robot>/odom`` CDR, with a subscriber on every key so that nothing is skipped as unmatched.
 
-- ``publish.today.cpu_per_pose``: ``Bridge._publish_pose`` with the ROS 2 endpoints off (pose JSON + odom CDR,
-  two puts); ``publish.ros2.cpu_per_pose``: the same call with them on (+ Odometry, TFMessage, JointState, three
+- ``publish.today.cpu_per_pose``: ``Publisher.pose`` (the bridge's one publishing step) with the ROS 2
+  endpoints off (pose JSON + odom CDR, two puts); ``publish.ros2.cpu_per_pose``: the same call with them on
+  (+ Odometry, TFMessage, JointState, three
   puts with attachments); ``publish.ros2_extra.cpu_per_pose`` is the difference, ``ratio.ros2_over_today``.
   Process CPU (Zenoh's threads included), back to back (``max``) and one pose per ms (``paced``, where each put
   also pays Zenoh's cross-thread hand-off).
@@ -41,10 +42,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 async def bench(args, n: int) -> int:
-    from amrbridge import Bridge
     from amrbridge.config import load_config
     from amrbridge.estimator import WheelState
     from amrbridge.ros2.endpoints import Ros2Endpoints
+    from amrbridge.service.publisher import Publisher
     from amrbridge.service.zenoh_io import ZenohEndpoints
     from amrbridge.transport.zenoh_config import loopback_config, open_session
 
@@ -54,7 +55,6 @@ async def bench(args, n: int) -> int:
     rep = Reporter("ros2", args.out)
     session = open_session(loopback_config("router", listen=[f"tcp/127.0.0.1:{port}"]))
     peer = None
-    bridge = Bridge(cfg)  # not entered: only its publishing step is used, on sessions made here
     zio = ZenohEndpoints(session, cfg.key_prefix)
     ros = Ros2Endpoints(session, cfg)
     try:
@@ -69,22 +69,21 @@ async def bench(args, n: int) -> int:
                 raise SystemExit("the subscriber never matched every key")
             time.sleep(0.01)
         wheels = [WheelState("left", position=1.0, velocity=5.0), WheelState("right", position=1.1, velocity=5.3)]
-        bridge.estimator.wheels[:] = wheels
+        publisher = Publisher(zio, cfg.control, wheels)  # the bridge's one publishing step, on sessions made here
         batch = steps(n)
-        bridge._zio = zio
         out: dict[str, list[float]] = {}
         for _ in range(args.runs):
             for mode, pause in (("max", 0.0), ("paced", 0.001)):
                 for variant, endpoints in (("today", None), ("ros2", ros)):
-                    bridge._ros2 = endpoints
-                    publish = bridge._publish_pose
+                    publisher.ros2 = endpoints
+                    publish = publisher.pose
                     with CpuClock() as c:
                         for step in batch:
                             publish(step)
                             if pause:
                                 time.sleep(pause)
                     out.setdefault(f"{mode}.{variant}", []).append(c.process / n * 1e6)
-            odom, tf, js = ros._odom.encode, ros._tf.encode, ros._joint_states.encode
+            odom, tf, js = ros.odom_encoder.encode, ros.tf_encoder.encode, ros.joint_states_encoder.encode
             for name, fn in (("odometry", lambda s, e=odom: e(s.stamp, s.pose.x, s.pose.y, s.pose.theta, 0.5, 0, 0)),
                              ("tf", lambda s, e=tf: e(s.stamp, s.pose.x, s.pose.y, s.pose.theta)),
                              ("joint_states", lambda s, e=js: e(s.stamp, [1.0, 1.1], [5.0, 5.3]))):
@@ -92,8 +91,7 @@ async def bench(args, n: int) -> int:
                     for step in batch:
                         fn(step)
                 out.setdefault(f"encode.{name}", []).append(c.thread / n * 1e6)
-        bridge._ros2 = None
-        bridge._zio = None
+        publisher.ros2 = None
         for mode in ("max", "paced"):
             today, ros2 = out[f"{mode}.today"], out[f"{mode}.ros2"]
             note = "process CPU / pose" + (", back to back" if mode == "max" else ", one pose per ms")

@@ -205,12 +205,14 @@ async def test_ros_cmd_vel_takes_the_json_path_refusals_and_counters_included():
                      ("cap", stamped_key, twist_stamped(1e3, 0, 0), b'{"vx": 1000}'),
                      ("cap", twist_key, twist(0, 0, -1e3), b'{"wz": -1000}')]
             for reason, key, ros_payload, json_payload in cases:
-                before = c.bad_commands[reason]
+                # a payload that does not decode is a bad command; one beyond the caps is refused (admission)
+                counts = c.refused_commands if reason == "cap" else c.bad_commands
+                before = counts[reason]
                 peer.put(key, ros_payload)
-                await wait_for(lambda r=reason, b=before: c.bad_commands[r] == b + 1, 5, f"{reason} via {key}")
+                await wait_for(lambda r=reason, b=before, n=counts: n[r] == b + 1, 5, f"{reason} via {key}")
                 if json_payload is not None:
                     json_cmd.put(json_payload)
-                    await wait_for(lambda r=reason, b=before: c.bad_commands[r] == b + 2, 5, f"{reason} via JSON")
+                    await wait_for(lambda r=reason, b=before, n=counts: n[r] == b + 2, 5, f"{reason} via JSON")
             for key, payload in ((stamped_key, twist_stamped(0, 0.4, 0)), (twist_key, twist(0, 0.4, 0))):
                 before = c.refused_commands["infeasible"]  # sideways on a differential drive
                 peer.put(key, payload)
@@ -238,8 +240,8 @@ async def test_ros_cmd_vel_takes_the_json_path_refusals_and_counters_included():
             await asyncio.to_thread(peer.close)
             bridge.stop()
             await runner
-    assert status_counters["bad_commands"] == {"cdr": 2, "not_finite": 4, "cap": 4}
-    assert status_counters["refused_commands"] == {"infeasible": 2}
+    assert status_counters["bad_commands"] == {"cdr": 2, "not_finite": 4}
+    assert status_counters["refused_commands"] == {"cap": 4, "infeasible": 2}
 
 
 async def test_tokens_go_when_the_bridge_stops_and_ros2_off_declares_nothing():

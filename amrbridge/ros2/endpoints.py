@@ -111,11 +111,12 @@ class Ros2Endpoints:
         self.zid = str(session.info.zid())
         self.node_token = node_token(sec.domain_id, self.zid, NODE_ID, sec.namespace, sec.node_name)
         self.publishers: dict[str, RosPublisher] = {}
-        self._odom = OdometryEncoder(ctl.frame_id, ctl.child_frame_id, pose_covariance=sec.pose_covariance_diagonal,
-                                     twist_covariance=sec.twist_covariance_diagonal, path="ros2")
-        self._tf = TransformEncoder(ctl.frame_id, ctl.child_frame_id) if sec.enable_odom_tf else None
+        self.odom_encoder = OdometryEncoder(ctl.frame_id, ctl.child_frame_id,
+                                            pose_covariance=sec.pose_covariance_diagonal,
+                                            twist_covariance=sec.twist_covariance_diagonal, path="ros2")
+        self.tf_encoder = TransformEncoder(ctl.frame_id, ctl.child_frame_id) if sec.enable_odom_tf else None
         names, self._joints = joint_names(config.drive.model)
-        self._joint_states = JointStateEncoder(names) if sec.publish_joint_states and names else None
+        self.joint_states_encoder = JointStateEncoder(names) if sec.publish_joint_states and names else None
         self._declared: list[Any] = []  # node token, subscribers, subscription tokens (undeclared in reverse)
         self._next_id = NODE_ID + 1
         self.subscription_tokens: list[str] = []
@@ -135,9 +136,9 @@ class Ros2Endpoints:
         s = self.session
         self._declared.append(s.liveliness().declare_token(self.node_token))
         outputs = [("odom", ODOMETRY_TYPE)]
-        if self._tf is not None:
+        if self.tf_encoder is not None:
             outputs.append(("tf", TF_TYPE))
-        if self._joint_states is not None:
+        if self.joint_states_encoder is not None:
             outputs.append(("joint_states", JOINT_STATE_TYPE))
         for which, ros_type in outputs:
             key, token = self._entity(EntityKind.PUBLISHER, which, ros_type)
@@ -160,10 +161,10 @@ class Ros2Endpoints:
         p, t = step.pose, step.twist
         odom = pubs.get("odom")
         if odom is not None and odom.matched:
-            odom.put(self._odom.encode(step.stamp, p.x, p.y, p.theta, t.vx, t.vy, t.wz))
+            odom.put(self.odom_encoder.encode(step.stamp, p.x, p.y, p.theta, t.vx, t.vy, t.wz))
         tf = pubs.get("tf")
         if tf is not None and tf.matched:
-            tf.put(self._tf.encode(step.stamp, p.x, p.y, p.theta))  # type: ignore[union-attr]
+            tf.put(self.tf_encoder.encode(step.stamp, p.x, p.y, p.theta))  # type: ignore[union-attr]
         js = pubs.get("joint_states")
         if js is not None and js.matched:
             positions, velocities = [], []
@@ -175,7 +176,7 @@ class Ros2Endpoints:
                 else:  # a steering joint: its heading; its rate is not measured
                     positions.append(w.steering)
                     velocities.append(math.nan)
-            js.put(self._joint_states.encode(step.stamp, positions, velocities))  # type: ignore[union-attr]
+            js.put(self.joint_states_encoder.encode(step.stamp, positions, velocities))  # type: ignore[union-attr]
 
     def close(self) -> None:
         """Undeclare everything: publishers (token first), subscriptions, the node token last. Twice is safe."""
