@@ -63,10 +63,14 @@ def test_flip_rule_never_turns_more_than_90_degrees(kind, xi, current):
     n = len(model.steerable)
     cur = np.full(n, current)
     inv = model.inverse(twist, steering=cur)
-    for h in inv.steering:
-        assert abs(wrap_angle(h - current)) <= math.pi / 2 + 1e-12
-    fresh = model.inverse(twist)  # a fresh inverse starts from headings 0
-    assert np.all(np.abs(fresh.steering) <= math.pi / 2 + 1e-12)
+    turns = [abs(wrap_angle(h - current)) for h in inv.steering]
+    if not model.groups:  # a free wheel takes the representation within 90°
+        assert max(turns) <= math.pi / 2 + 1e-12
+    else:  # a coupled group flips as one: its largest turn is no larger than with the other representation
+        assert max(turns) <= max(math.pi - t for t in turns) + 1e-9
+    fresh = model.inverse(twist)  # no current heading: the representation in [−π/2, π/2]
+    if not model.groups:
+        assert np.all(np.abs(fresh.steering) <= math.pi / 2 + 1e-12)
     # flipping does not change what the wheel does on the ground: FK still gives the twist
     fk = model.forward(inv.wheel_speeds, inv.steering)
     np.testing.assert_allclose(fk.twist, twist, atol=1e-9)

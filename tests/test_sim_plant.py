@@ -257,17 +257,16 @@ def test_slip_changes_the_truth_not_the_encoders(diff):
     assert pose_close(slip.truth_pose, integrate(Pose2D(), Twist2D(0.375, 0.0, 0.5), 1.0), 1e-9)
 
 
-def test_lock_skids_the_wheel_and_drops_it_from_the_truth(diff):
+def test_a_locked_wheel_holds_its_contact_and_the_robot_pivots_about_it(diff):
     clean = straight(Plant(diff, INSTANT))
     locked = straight(Plant(diff, INSTANT, Faults(lock_wheel=0)))
     assert locked.encoder(0) == (0.0, 0.0)  # the locked wheel's encoder does not turn
     assert locked.encoder(1) == clean.encoder(1)
     assert locked.status(0) & FeedbackStatus.OVERCURRENT  # asked to turn, it sits in its current limit
     assert not clean.status(0) & FeedbackStatus.OVERCURRENT
-    # only the right wheel's rows remain: [1 0 d]·ξ = r·ψ̇ = 0.5, [0 1 0]·ξ = 0, d = 0.25; the least-squares
-    # (minimum-norm) twist is ξ = (0.5, 0, 0.5·d)/(1 + d²)
-    d = 0.25
-    twist = Twist2D(0.5 / (1 + d * d), 0.0, 0.5 * d / (1 + d * d))
+    # the left contact stands still, the right one moves at r·ψ̇ = 0.5 m/s, 2d = 0.5 m away: the robot pivots
+    # about the left wheel at wz = 0.5 / 0.5 = 1 rad/s, and P (d = 0.25 m from the pivot) moves at 0.25 m/s
+    twist = Twist2D(0.25, 0.0, 1.0)
     assert pose_close(locked.truth_pose, integrate(Pose2D(), twist, 1.0), 1e-9)
 
 

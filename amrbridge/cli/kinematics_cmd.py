@@ -24,6 +24,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         q.add_argument("--vx", type=finite_float, default=0.0, help="m/s")
         q.add_argument("--vy", type=finite_float, default=0.0, help="m/s")
         q.add_argument("--wz", type=finite_float, default=0.0, help="rad/s")
+        if name == "inverse":
+            q.add_argument("--steering", type=float_list, default=None, metavar="H1,H2,…",
+                           help="current heading per steerable wheel [rad] for the flip rule (default: none, "
+                                "headings come out in [−π/2, π/2])")
         if name == "integrate":
             q.add_argument("--dt", type=finite_float, required=True, help="step [s], > 0")
             q.add_argument("--steps", type=int, default=1, help="number of steps (default 1)")
@@ -51,9 +55,18 @@ def main(args: argparse.Namespace) -> int:
         print_json({"vx": float(fk.twist[0]), "vy": float(fk.twist[1]), "wz": float(fk.twist[2]),
                     "residual": fk.residual})
     elif args.action == "inverse":
-        inv = model.inverse(np.array([args.vx, args.vy, args.wz]))
+        from amrbridge.kinematics.angles import HeadingRange
+
+        n_steer = len(model.steerable)
+        if args.steering is not None and len(args.steering) != n_steer:
+            raise UsageError(f"--steering: expected {n_steer} values "
+                             f"({', '.join(w.name for w in model.steerable)}), got {len(args.steering)}")
+        lim = cfg.limits.steering  # the gate's flip rule: inside limits.steering
+        inv = model.inverse(np.array([args.vx, args.vy, args.wz]), args.steering,
+                            limits=HeadingRange.of(lim.min_angle, lim.max_angle))
         print_json({"wheel_speeds": inv.wheel_speeds.tolist(), "steering": inv.steering.tolist(),
-                    "infeasibility": inv.sliding_residual})
+                    "infeasibility": inv.sliding_residual,
+                    "unreachable": [model.steerable[k].name for k in inv.unreachable]})
     else:
         from amrbridge.odometry import Pose2D, Twist2D, integrate
 

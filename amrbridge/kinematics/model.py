@@ -9,8 +9,22 @@ in the least-squares sense. The residual ‖A·ξ̇ − b‖ says how inconsiste
 slip-free feedback, the raw material of the slip checks. Castor and spherical wheels are passive and
 add no rows; skid wheels add their rolling rows only (their sliding is by design).
 
+Where the rows cannot see the whole twist (rank < 3: a wheel weighted 0, too few encoders) the solve takes
+the least-norm twist in (ẋ, ẏ, L·θ̇), L the robot's size (RMS distance of the wheel mounts from P): every
+unknown in m/s, so the answer does not depend on the unit of length (a plain least-norm in (ẋ, ẏ, θ̇) mixes
+m/s with rad/s, and the same robot in mm gave another twist). Feasibility projections use the same metric.
+
 Inverse kinematics (ξ̇_R → each wheel) is per wheel: the rolling row gives ψ̇, a steerable wheel's β comes
-from its sliding row (the seed's atan2 formula), a castor's β̇ from its sliding row.
+from its sliding row (the seed's atan2 formula) and the flip rule (:mod:`amrbridge.kinematics.angles`),
+a castor's β̇ from its sliding row.
+
+Parallel steering groups (synchro): the wheels share one heading, so every wheel's contact velocity
+v + θ̇·(−y_i, x_i) must be parallel to it. With θ̇ ≠ 0, v_i − v_j = θ̇·J(p_i − p_j) must be parallel too, which
+needs the mounts on one line (direction e); then the common heading is normal to e and the one constraint is
+"no velocity along e" for points of that line: [e_x, e_y, e_y·x_0 − e_x·y_0]·ξ̇ = 0 (rotation about a point
+on the line). So the feasible set is {θ̇ = 0} for a group not on one line, and {θ̇ = 0} ∪ {that row} for a
+group on one line: a union of two planes, not a subspace. :meth:`DriveModel.infeasibility` and
+:meth:`DriveModel.project_feasible` take the nearer branch.
 
 Degrees (seed, "Maneuverability of AMRs"), with S the sliding rows of fixed and steerable wheels:
     mobility       f_m = 3 − rank(S(β*))
@@ -30,6 +44,7 @@ from enum import Enum
 
 import numpy as np
 
+from amrbridge.kinematics.angles import FULL_CIRCLE, HeadingRange, flip
 from amrbridge.kinematics.wheels import (
     CONSTRAINING,
     EPS,
@@ -41,7 +56,6 @@ from amrbridge.kinematics.wheels import (
     rolling_gain,
     rolling_row,
     sliding_row,
-    wrap_angle,
 )
 
 
@@ -50,7 +64,8 @@ class Coupling(Enum):
 
     #: Linkage keeps each wheel normal to the line to one ICR (Ackermann): no extra body constraint.
     ACKERMANN = "ackermann"
-    #: All wheels turn together and stay parallel (synchro drive): the body cannot rotate.
+    #: All wheels turn together and stay parallel (synchro drive): the body cannot rotate, unless the
+    #: wheels stand on one line (then it may rotate about a point of that line; module docstring).
     PARALLEL = "parallel"
 
 
@@ -75,7 +90,8 @@ class ForwardResult:
         twist: (vx, vy, wz) [m/s, m/s, rad/s] in the robot frame.
         residual: ‖W^½(A·ξ̇ − b)‖ over all rows [m/s] (W = the weights, 1 without); 0 for consistent feedback.
         wheel_residuals: per wheel, the norm of its rows' residuals [m/s] (which wheel disagrees).
-        rank: rank of the stacked system; < 3 means part of the twist is unobservable (set to 0).
+        rank: rank of the stacked system; < 3 means part of the twist is unobservable (the least-norm
+            twist in (vx, vy, L·wz) is taken, module docstring).
     """
 
     twist: np.ndarray
@@ -94,27 +110,49 @@ class InverseResult:
         castor_rates: β̇ per castor wheel, in order [rad/s].
         sliding_residual: ‖C_fixed·ξ̇‖ plus coupling violations [m/s, rad/s]: > 0 means the twist breaks
             a sliding constraint of this drive (infeasible: the wheels would slip).
+        unreachable: indices (into ``steering``) of moving wheels for which neither heading nor its flip
+            lies inside the steering range given; their headings ignore the range.
     """
 
     wheel_speeds: np.ndarray
     steering: np.ndarray
     castor_rates: np.ndarray
     sliding_residual: float
+    unreachable: tuple[int, ...] = ()
 
 
 def _rank(m: np.ndarray) -> int:
+    """Rank of rows of length 3 whose columns are all in one unit (scaled by :attr:`DriveModel._scale`)."""
     if m.size == 0:
         return 0
     return int(np.linalg.matrix_rank(m, tol=1e-7))
 
 
 def _null_space(m: np.ndarray) -> np.ndarray:
-    """Orthonormal basis (3×k) of the null space of m (rows of length 3)."""
+    """Orthonormal basis (3×k) of the null space of m (rows of length 3, scaled columns)."""
     if m.size == 0:
         return np.eye(3)
     _, s, vt = np.linalg.svd(m)
     rank = int((s > 1e-7).sum())
     return vt[rank:].T
+
+
+def _parallel_branches(wheels: Sequence[Wheel], scale: float) -> list[np.ndarray]:
+    """The feasible set of one parallel steering group as alternative constraint rows (module docstring):
+    [] when nothing is constrained (one wheel, or all on one spot), [θ̇ = 0] for a group not on one line,
+    [θ̇ = 0, the row of its line] for a group on one line."""
+    if len(wheels) < 2:
+        return []
+    pts = np.array([w.position for w in wheels])
+    centred = pts - pts.mean(axis=0)
+    _, sv, vt = np.linalg.svd(centred)
+    no_rotation = np.array([0.0, 0.0, 1.0])
+    if sv[0] < EPS * scale:
+        return []  # every wheel on one spot: their contact velocities are one and the same
+    if sv[1] > EPS * scale:
+        return [no_rotation]
+    (ex, ey), (x0, y0) = vt[0], pts[0]
+    return [no_rotation, np.array([ex, ey, ey * x0 - ex * y0])]
 
 
 @dataclass(frozen=True)
@@ -137,8 +175,9 @@ class DriveModel:
     _fixed_rank: int = field(init=False, repr=False)
     _fk_gain: tuple[tuple[float, ...], ...] | None = field(init=False, repr=False)
     _fk_res: tuple[tuple[float, ...], ...] | None = field(init=False, repr=False)
-    _constraint: np.ndarray = field(init=False, repr=False)
-    _projector: np.ndarray = field(init=False, repr=False)
+    _scale: np.ndarray = field(init=False, repr=False)
+    _branches: tuple[tuple[np.ndarray, np.ndarray], ...] = field(init=False, repr=False)
+    _flip_sets: tuple[tuple[int, ...], ...] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not self.wheels:
@@ -160,15 +199,29 @@ class DriveModel:
         set_ = object.__setattr__
         set_(self, "_steer_idx", tuple(i for i, w in enumerate(self.wheels) if w.type is WheelType.STEERABLE))
         set_(self, "_castor_idx", tuple(i for i, w in enumerate(self.wheels) if w.type is WheelType.CASTOR))
-        # Body constraints that no steering can meet: fixed wheels' sliding rows, and for a parallel
-        # group "no rotation" (parallel wheels at different places cannot share an ICR at finite range).
-        rows = [_model_sliding_row(w) for w in self.wheels if w.type is WheelType.FIXED]
-        if any(g.coupling is Coupling.PARALLEL and len(g.wheels) > 1 for g in self.groups):
-            rows.append(np.array([0.0, 0.0, 1.0]))
-        constraint = np.array(rows) if rows else np.zeros((0, 3))
-        set_(self, "_constraint", constraint)
-        basis = _null_space(constraint)
-        set_(self, "_projector", basis @ basis.T)
+        # (ẋ, ẏ, θ̇) = S·(ẋ, ẏ, L·θ̇): solves and projections in one unit (module docstring)
+        size = math.sqrt(sum(w.l * w.l for w in self.wheels) / len(self.wheels))
+        set_(self, "_scale", np.array([1.0, 1.0, 1.0 / size if size > EPS else 1.0]))
+        # Body constraints that no steering can meet: fixed wheels' sliding rows, plus per parallel group
+        # one of its alternatives; each combination is a branch (constraint rows, projector onto its plane).
+        fixed = [_model_sliding_row(w) for w in self.wheels if w.type is WheelType.FIXED]
+        combos: list[list[np.ndarray]] = [fixed]
+        for g in self.groups:
+            if g.coupling is Coupling.PARALLEL:
+                alts = _parallel_branches([by_name[n] for n in g.wheels], 1.0 / self._scale[2])
+                if alts:
+                    combos = [rows + [alt] for rows in combos for alt in alts]
+        branches = []
+        for rows in combos:
+            constraint = np.array(rows).reshape(-1, 3)
+            basis = _null_space(constraint * self._scale)
+            branches.append((constraint, (self._scale[:, None] * (basis @ basis.T)) / self._scale))
+        set_(self, "_branches", tuple(branches))
+        # wheels that flip together: one set per coupled group, one per other steerable wheel
+        slot = {self.wheels[i].name: k for k, i in enumerate(self._steer_idx)}
+        grouped = [tuple(slot[n] for n in g.wheels) for g in self.groups]
+        free = [(k,) for n, k in slot.items() if all(n not in g.wheels for g in self.groups)]
+        set_(self, "_flip_sets", tuple(grouped + free))
         if self._steer_idx or any(w.type is WheelType.CASTOR and w.measured for w in self.wheels):
             set_(self, "_fixed_a", None)
             set_(self, "_fixed_pinv", None)
@@ -179,9 +232,9 @@ class DriveModel:
         else:
             a, owners = self._stack(np.zeros(0))
             set_(self, "_fixed_a", a)
-            set_(self, "_fixed_pinv", np.linalg.pinv(a, rcond=1e-9))
+            set_(self, "_fixed_pinv", self._pinv(a))
             set_(self, "_fixed_rows", owners)
-            set_(self, "_fixed_rank", _rank(a))
+            set_(self, "_fixed_rank", _rank(a * self._scale))
             # twist = K·ψ̇ and residual = ‖M·ψ̇‖ with K = P·B, M = (A·P − I)·B, B mapping wheel speeds to the
             # right-hand side (gain on each wheel's rolling row): the per-frame path in plain floats
             b_map = np.zeros((len(owners), self.n_wheels))
@@ -196,7 +249,16 @@ class DriveModel:
             set_(self, "_fk_gain", tuple(tuple(float(v) for v in row) for row in k_mat))
             set_(self, "_fk_res", rows)
 
+    def _pinv(self, a: np.ndarray) -> np.ndarray:
+        """Least-squares, least-norm solver of ``a·ξ̇ = b`` in the scaled unknowns (module docstring)."""
+        return self._scale[:, None] * np.linalg.pinv(a * self._scale, rcond=1e-9)
+
     # ------------------------------------------------------------------ structure
+
+    @property
+    def length_scale(self) -> float:
+        """L [m]: the robot's size, RMS distance of the wheel mounts from P (1 if every wheel is at P)."""
+        return float(1.0 / self._scale[2])
 
     @property
     def n_wheels(self) -> int:
@@ -284,20 +346,20 @@ class DriveModel:
                 raise ValueError(f"expected {self.n_wheels} non-negative weights, got {weights!r}")
             sw = np.sqrt(np.array([wts[i] for i, _ in owners]))
             aw, bw = a * sw[:, None], b * sw
-            twist = np.linalg.pinv(aw, rcond=1e-9) @ bw
+            twist = self._pinv(aw) @ bw
         elif pinv is not None:
             sw, aw = None, a
             twist = pinv @ b
         else:
             sw, aw = None, a
-            twist = np.linalg.pinv(a, rcond=1e-9) @ b
+            twist = self._pinv(a) @ b
         res = a @ twist - b
         per_wheel = np.zeros(self.n_wheels)
         for (i, _), r in zip(owners, res, strict=True):
             per_wheel[i] += r * r
         # the residual of the weighted problem (a wheel weighted 0 does not count); per wheel: unweighted
         res_w = res if sw is None else res * sw
-        rank = self._fixed_rank if pinv is not None else _rank(aw)  # the SVD is most of forward()'s cost
+        rank = self._fixed_rank if pinv is not None else _rank(aw * self._scale)  # the SVD: most of the cost
         return ForwardResult(twist=twist, residual=float(np.sqrt(res_w @ res_w)),
                              wheel_residuals=np.sqrt(per_wheel), rank=rank)
 
@@ -333,31 +395,53 @@ class DriveModel:
     # ------------------------------------------------------------------ inverse
 
     def inverse(self, twist: Sequence[float] | np.ndarray, steering: Sequence[float] | None = None,
-                castor_angles: Sequence[float] | None = None) -> InverseResult:
+                castor_angles: Sequence[float] | None = None, *,
+                limits: HeadingRange | None = None) -> InverseResult:
         """Wheel speeds, steering headings and castor rates for a body twist (vx, vy, wz).
 
-        ``steering`` holds the current headings of the steerable wheels (default: as configured). Each
-        steerable wheel takes the seed's atan2 angle or the same angle + π with the speed reversed,
-        whichever is nearer its current heading, so it never turns more than 90°. When the wheel's mount
-        point does not move, it keeps its heading. ``castor_angles`` is the current β of each castor.
+        ``steering`` holds the current headings of the steerable wheels (None: not known). Each steerable
+        wheel takes its rolling direction (the seed's atan2 angle) or the same + π with the speed reversed,
+        by the flip rule of :mod:`amrbridge.kinematics.angles` within ``limits`` (default: the whole
+        circle): nearest the current heading, or in [−π/2, π/2] when there is none. A coupled group flips
+        as one. A wheel whose mount point does not move keeps its current heading (brought inside
+        ``limits``), or without one its configured heading in [−π/2, π/2]. ``castor_angles`` is the
+        current β of each castor (default: as configured).
         """
         xi = np.asarray(twist, dtype=float)
         if xi.shape != (3,):
             raise ValueError(f"twist must be (vx, vy, wz), got shape {xi.shape}")
-        current = self.default_steering() if steering is None else np.asarray(steering, dtype=float)
-        if current.shape != (len(self._steer_idx),):
+        current = None if steering is None else np.asarray(steering, dtype=float)
+        if current is not None and current.shape != (len(self._steer_idx),):
             raise ValueError(f"expected {len(self._steer_idx)} steering angles, got shape {current.shape}")
+        rng = FULL_CIRCLE if limits is None else limits
         cb = (np.array([w.beta for w in self.castors]) if castor_angles is None
               else np.asarray(castor_angles, dtype=float))
-        speeds = np.zeros(self.n_wheels)
         headings = np.zeros(len(self._steer_idx))
+        unreachable: list[int] = []
+        for members in self._flip_sets:
+            moving, wanted = [], []
+            for k in members:
+                w = self.wheels[self._steer_idx[k]]
+                h = rolling_direction(w, xi)
+                if h is not None:
+                    moving.append(k)
+                    wanted.append(h)
+                elif current is not None:
+                    headings[k] = rng.clamp(float(current[k]))
+                else:
+                    rest = flip([w.heading], None, rng)
+                    headings[k] = rest.headings[0] if rest.inside else rng.clamp(w.heading)
+            if moving:
+                choice = flip(wanted, None if current is None else [float(current[k]) for k in moving], rng)
+                headings[moving] = choice.headings
+                if not choice.inside:
+                    unreachable += moving
+        speeds = np.zeros(self.n_wheels)
         rates = np.zeros(len(self._castor_idx))
         k_s = k_c = 0
         for i, w in enumerate(self.wheels):
             if w.type is WheelType.STEERABLE:
-                heading = steer_heading(w, xi, float(current[k_s]))
-                headings[k_s] = heading
-                beta = beta_from_heading(w.alpha, heading)
+                beta = beta_from_heading(w.alpha, float(headings[k_s]))
                 speeds[i] = float(rolling_row(w, beta) @ xi) / w.radius
                 k_s += 1
             elif w.type is WheelType.CASTOR:
@@ -371,21 +455,34 @@ class DriveModel:
             else:  # fixed, swedish
                 speeds[i] = float(rolling_row(w) @ xi) / rolling_gain(w)
         return InverseResult(wheel_speeds=speeds, steering=headings, castor_rates=rates,
-                             sliding_residual=self.infeasibility(xi))
+                             sliding_residual=self.infeasibility(xi), unreachable=tuple(sorted(unreachable)))
 
     # ------------------------------------------------------------------ feasibility
 
     def infeasibility(self, twist: Sequence[float] | np.ndarray) -> float:
         """How far a twist breaks the drive's sliding constraints: ‖C·ξ̇‖, C the rows no steering can
-        satisfy (fixed wheels, a parallel steering group's "no rotation"). 0 for a feasible twist."""
-        if self._constraint.size == 0:
-            return 0.0
-        r = self._constraint @ np.asarray(twist, dtype=float)
-        return float(np.sqrt(r @ r))
+        satisfy (fixed wheels, a parallel steering group's; the nearer branch of a group on one line).
+        0 for a feasible twist."""
+        xi = np.asarray(twist, dtype=float)
+        best = math.inf
+        for constraint, _ in self._branches:
+            if constraint.size == 0:
+                return 0.0
+            r = constraint @ xi
+            best = min(best, float(np.sqrt(r @ r)))
+        return best
 
     def project_feasible(self, twist: Sequence[float] | np.ndarray) -> np.ndarray:
-        """The nearest twist (Euclidean in (vx, vy, wz)) that meets every sliding constraint."""
-        return self._projector @ np.asarray(twist, dtype=float)
+        """The nearest twist (Euclidean in (vx, vy, L·wz), module docstring) that meets every sliding
+        constraint."""
+        xi = np.asarray(twist, dtype=float)
+        best, dist = xi, math.inf
+        for _, projector in self._branches:
+            p = projector @ xi
+            d = float(np.linalg.norm((p - xi) / self._scale))
+            if d < dist - 1e-15:
+                best, dist = p, d
+        return best
 
     # ------------------------------------------------------------------ degrees
 
@@ -401,28 +498,31 @@ class DriveModel:
         Uses the true geometry of every wheel, skid wheels included: a skid-steer robot really has
         f_m = 1 (it can only roll straight without skidding), whatever its odometry model assumes.
         """
+        sc = self._scale
         s_fixed = np.array([sliding_row(w) for w in self.wheels if w.type is WheelType.FIXED]).reshape(-1, 3)
         if not self._steer_idx:
-            return _degrees(s_fixed, np.zeros((0, 3)), 0)
-        motion = s_fixed
-        if any(g.coupling is Coupling.PARALLEL and len(g.wheels) > 1 for g in self.groups):
-            motion = np.vstack([s_fixed, [0.0, 0.0, 1.0]])
-        basis = _null_space(motion)
-        if basis.shape[1] == 0:  # the fixed wheels alone lock the body: steering changes nothing
-            return _degrees(s_fixed, np.zeros((0, 3)), 0)
-        rng = np.random.default_rng(20260)
+            return _degrees(s_fixed * sc, np.zeros((0, 3)), 0)
         best: Degrees | None = None
-        for _ in range(5):  # a few generic twists guard against an unlucky draw (ICR on a wheel)
-            xi = basis @ rng.normal(size=basis.shape[1])
-            betas = self._betas(self.inverse(xi, steering=np.zeros(len(self._steer_idx))).steering)
-            s_steer = np.array([sliding_row(self.wheels[i], betas[i]) for i in self._steer_idx])
-            d = _degrees(np.vstack([s_fixed, s_steer]), s_steer, self.steering_inputs())
-            if best is None or d.maneuverability > best.maneuverability:
-                best = d
+        for constraint, _ in self._branches:  # each way the body may move (one, or two for a group on a line)
+            motion = np.vstack([s_fixed, constraint[len(s_fixed):]])  # the true fixed rows + the group's
+            basis = _null_space(motion * sc)
+            if basis.shape[1] == 0:  # the fixed wheels alone lock the body: steering changes nothing
+                d = _degrees(s_fixed * sc, np.zeros((0, 3)), 0)
+                best = d if best is None or d.maneuverability > best.maneuverability else best
+                continue
+            rng = np.random.default_rng(20260)
+            for _ in range(5):  # a few generic twists guard against an unlucky draw (ICR on a wheel)
+                xi = sc * (basis @ rng.normal(size=basis.shape[1]))
+                betas = self._betas(self.inverse(xi, steering=np.zeros(len(self._steer_idx))).steering)
+                s_steer = np.array([sliding_row(self.wheels[i], betas[i]) for i in self._steer_idx])
+                d = _degrees(np.vstack([s_fixed, s_steer]) * sc, s_steer * sc, self.steering_inputs())
+                if best is None or d.maneuverability > best.maneuverability:
+                    best = d
         return best  # type: ignore[return-value]
 
 
 def _degrees(s_full: np.ndarray, s_steer: np.ndarray, inputs: int) -> Degrees:
+    """Degrees from scaled sliding rows (S and S')."""
     f_m = 3 - _rank(s_full)
     f_s = min(_rank(s_steer), inputs)
     return Degrees(mobility=f_m, steerability=f_s, maneuverability=f_m + f_s)
@@ -438,21 +538,19 @@ def _model_sliding_row(w: Wheel, beta: float | None = None) -> np.ndarray:
     return row
 
 
-def steer_heading(w: Wheel, twist: np.ndarray, current_heading: float) -> float:
-    """Heading for steerable wheel ``w`` under ``twist``: the seed's
+def rolling_direction(w: Wheel, twist: np.ndarray) -> float | None:
+    """The heading steerable wheel ``w`` needs under ``twist``: the direction its mount point moves, from
+    the seed's
 
         β = atan2( cos α·ẋ + sin α·ẏ,  sin α·ẋ − cos α·ẏ − l·θ̇ )
 
-    (sliding constraint = 0, rolling speed ≥ 0), or β + π with the speed reversed, whichever heading is
-    nearer ``current_heading``. Keeps ``current_heading`` when the mount point does not move.
+    (sliding constraint = 0, rolling speed ≥ 0), or None when the mount point does not move. Whether the
+    wheel takes it or its flip is the flip rule's choice (:func:`amrbridge.kinematics.angles.flip`).
     """
     xd, yd, td = float(twist[0]), float(twist[1]), float(twist[2])
     ca, sa = math.cos(w.alpha), math.sin(w.alpha)
     num = ca * xd + sa * yd
     den = sa * xd - ca * yd - w.l * td
     if math.hypot(num, den) < EPS:
-        return current_heading
-    h = heading_from_beta(w.alpha, math.atan2(num, den))
-    if abs(wrap_angle(h - current_heading)) > math.pi / 2:
-        h = wrap_angle(h + math.pi)
-    return h
+        return None
+    return heading_from_beta(w.alpha, math.atan2(num, den))

@@ -57,6 +57,8 @@ from enum import Enum
 
 import numpy as np
 
+from amrbridge.kinematics.angles import wrap_angle
+
 #: Below this a length, speed or cos γ counts as zero (one epsilon for the whole kinematics package).
 EPS = 1e-9
 
@@ -83,12 +85,6 @@ def heading_from_beta(alpha: float, beta: float) -> float:
 def beta_from_heading(alpha: float, heading: float) -> float:
     """Inverse of :func:`heading_from_beta`: β = φ − α + π/2 [rad] (not wrapped)."""
     return heading - alpha + math.pi / 2
-
-
-def wrap_angle(a: float) -> float:
-    """Wrap an angle to (−π, π]."""
-    w = math.remainder(a, 2 * math.pi)
-    return math.pi if w == -math.pi else w
 
 
 @dataclass(frozen=True)

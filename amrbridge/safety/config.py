@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import Any
 
+from amrbridge.kinematics.angles import HeadingRange
 from amrbridge.safety.limits import AxisLimits
 from amrbridge.schema import spec
 
@@ -40,6 +41,9 @@ class SteeringLimits:
     max_rate: float | None = spec(None, unit="rad/s", doc="steering rate limit", rule="gt0")
     align_tolerance: float = spec(0.05, unit="rad", doc="heading error under which a wheel drives at full speed",
                                   rule="ge0")
+
+    def __post_init__(self) -> None:
+        HeadingRange.of(self.min_angle, self.max_angle)  # within [−π, π], min ≤ max (raises ValueError)
 
 
 @dataclass(frozen=True)

@@ -9,11 +9,14 @@ Per control period (dt):
 4. traction (slip check 2): body acceleration ≤ μ·g and centripetal v·ω ≤ μ·g (scales v and ω together,
    so the path keeps its curvature); every wheel's rim acceleration ≤ μ·g
 5. a check flagged with action ``limit`` scales the twist by ``limit_scale``; ``stop`` zeroes it
-6. inverse kinematics (flip rule from the current commanded headings)
+6. inverse kinematics: the flip rule (kinematics/angles.py) from the current commanded headings, inside
+   the steering limits
 7. wheel saturation: if a wheel would exceed ``max_wheel_speed`` the whole twist is scaled down
    (curvature kept)
-8. steering: heading limits (refuse if neither the angle nor its flip fits), rate limit, and the wheel's
-   speed scaled by cos(heading error) until it reaches its angle
+8. steering: refuse if a moving wheel has neither its heading nor the flip inside the limits; rate limit
+   along the path the limits allow (through ±π only on the whole circle); each wheel's speed scaled by
+   cos(error to the heading it is turning to) until it gets there, 0 while more than 90° away; every
+   heading sent in (−π, π]
 
 Pure: state is the previous outputs; time is the dt passed in.
 """
@@ -25,8 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from amrbridge.kinematics.model import DriveModel
-from amrbridge.kinematics.wheels import wrap_angle
+from amrbridge.kinematics.angles import HeadingRange, wrap_angle
+from amrbridge.kinematics.model import DriveModel, InverseResult
 from amrbridge.safety.config import Action, Infeasible, Limits, Safety
 from amrbridge.safety.limits import limit
 
@@ -58,6 +61,7 @@ class CommandGate:
             self.headings = self.model.default_steering()
         lim = self.limits
         self._axes = (lim.linear.x, lim.linear.y, lim.angular.z)
+        self._range = HeadingRange.of(lim.steering.min_angle, lim.steering.max_angle)
 
     def reset(self) -> None:
         """Forget the limiter history (after a stop: the robot is at rest)."""
@@ -99,7 +103,7 @@ class CommandGate:
             xi = xi * self.safety.limit_scale
             notes.append("slip-limit")
         # 6. inverse kinematics
-        inv = self.model.inverse(xi, steering=self.headings)
+        inv = self.model.inverse(xi, steering=self.headings, limits=self._range)
         speeds, target = inv.wheel_speeds.copy(), inv.steering.copy()
         # 7. wheel saturation
         vmax = self.limits.max_wheel_speed
@@ -113,7 +117,7 @@ class CommandGate:
         # 8. steering
         steer = target
         if target.size:
-            steer, speeds, refused = self._steering(target, speeds, dt)
+            steer, speeds, refused = self._steering(inv, speeds, dt)
             if refused:
                 out = self.zero()
                 return GateOutput(out.wheel_speeds, out.steering, out.twist, (*notes, "steering"), refused)
@@ -142,28 +146,24 @@ class CommandGate:
             acted = True
         return xi, acted
 
-    def _steering(self, target: np.ndarray, speeds: np.ndarray, dt: float):
-        lim = self.limits.steering
-        out = target.copy()
-        lo = lim.min_angle if lim.min_angle is not None else -math.inf
-        hi = lim.max_angle if lim.max_angle is not None else math.inf
+    def _steering(self, inv: InverseResult, speeds: np.ndarray, dt: float):
+        """Stage 8: headings to send and the speeds scaled to them, or the reason to refuse."""
+        lim, rng = self.limits.steering, self._range
+        target = inv.steering
         steer_idx = self.model.steer_indices
+        for k in inv.unreachable:
+            i = steer_idx[k]
+            if abs(speeds[i]) > 1e-9:
+                return target, speeds, (f"steering: wheel '{self.model.wheels[i].name}' would need heading "
+                                        f"{target[k]:.3f} rad (or its flip) outside [{rng.lo}, {rng.hi}]")
+        out = np.empty_like(target)
+        step = math.inf if lim.max_rate is None else lim.max_rate * dt
         for k, i in enumerate(steer_idx):
-            h = out[k]
-            if not lo <= h <= hi:
-                flipped = wrap_angle(h + math.pi)
-                if lo <= flipped <= hi:
-                    out[k], speeds[i] = flipped, -speeds[i]
-                elif abs(speeds[i]) > 1e-9:
-                    name = self.model.wheels[i].name
-                    return out, speeds, f"steering: wheel '{name}' would need heading {h:.3f} rad outside [{lo}, {hi}]"
-        if lim.max_rate is not None:
-            step = lim.max_rate * dt
-            for k in range(out.size):
-                err = wrap_angle(out[k] - self.headings[k])
-                out[k] = self.headings[k] + max(-step, min(step, err))
-        for k, i in enumerate(steer_idx):  # slow down a wheel that has not reached its angle yet
-            err = abs(wrap_angle(target[k] - out[k]))
-            if err > lim.align_tolerance:
+            start = rng.clamp(float(self.headings[k]))  # a wheel measured outside the limits: enter them first
+            turn = rng.path(start, float(target[k]))
+            moved = start + max(-step, min(step, turn))
+            err = abs(turn) - abs(moved - start)  # still to go along the same path
+            if err > lim.align_tolerance:  # slow down a wheel that has not reached its angle yet
                 speeds[i] *= max(0.0, math.cos(err))
+            out[k] = wrap_angle(moved)
         return out, speeds, None
