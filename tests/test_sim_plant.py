@@ -8,6 +8,9 @@ import pytest
 
 from amrbridge.can.protocol import FeedbackStatus
 from amrbridge.config import load_config
+from amrbridge.kinematics import closed_forms as cf
+from amrbridge.kinematics import drives
+from amrbridge.kinematics.model import DriveModel
 from amrbridge.odometry import Integration, Pose2D, Twist2D, integrate
 from amrbridge.sim.plant import DriveState, EstopRelease, Faults, Plant, PlantParams
 
@@ -297,3 +300,85 @@ def test_faults_can_change_while_running(diff):
     assert plant.encoder(0) == (angle, 0.0)
     assert [w.name for w in plant.wheels()] == ["left", "right"]
     assert plant.wheel(0).commanded_speed == 5.0 and plant.wheel(0).state is DriveState.ENABLED
+
+
+# ---------------------------------------------------------------------------------------------- truth vs closed forms
+# The truth comes from the contact points' motion (amrbridge/sim/ground.py), not from DriveModel.forward: here it
+# is held against the seed's closed form of every drive (amrbridge/kinematics/closed_forms.py), with
+# DriveModel.forward made to fail, so a bug in the bridge's kinematics cannot hide in the truth.
+def _closed_form_cases():
+    r = 0.1
+    cases = []
+    vx, wz = 0.4, 0.8
+    cases.append(("differential", drives.differential(r, 0.5), cf.differential_inverse(vx, wz, r, 0.25), None,
+                  (vx, 0.0, wz)))
+    pl, pr = cf.differential_inverse(vx, wz, r, 0.25)  # skid steer: each side as one differential wheel
+    cases.append(("skid_steer", drives.skid_steer(r, 0.5, 0.4), (pl, pl, pr, pr), None,
+                  cf.differential_forward(pl, pr, r, 0.25)))
+    cases.append(("mecanum", drives.mecanum(0.05, 0.5, 0.4), cf.mecanum_inverse(0.2, 0.3, 0.5, 0.05, 0.25, 0.2),
+                  None, (0.2, 0.3, 0.5)))
+    om = drives.omni(0.05, 0.3, 3)
+    cases.append(("omni", om, [cf.omni_inverse(w.alpha, 0.3, 0.05, 0.3, -0.2, 0.7) for w in om.wheels], None,
+                  (0.3, -0.2, 0.7)))
+    st_ = drives.steered(r, 0.4)
+    sol = [cf.steered_wheel(w.alpha, 0.4, r, 0.3, 0.2, -0.5) for w in st_.wheels]
+    cases.append(("steered", st_, [p for _, p in sol], [h for h, _ in sol], (0.3, 0.2, -0.5)))
+    v_f, v_l, v_r, w_t = cf.tricycle(0.3, 0.5, 0.8, 0.25)
+    cases.append(("tricycle", drives.tricycle(r, 0.8, 0.5), (v_f / r, v_l / r, v_r / r), [0.3], (0.5, 0.0, w_t)))
+    h_s, p_s = cf.synchro(0.3, -0.2, r)
+    cases.append(("synchro", drives.synchro(r, 0.3, 3), (p_s,) * 3, [h_s] * 3, (0.3, -0.2, 0.0)))
+    v_lr, v_rr, v_lf, v_rf, d_l, d_r = cf.ackermann(0.6, 0.3, 1.0, 0.7)
+    cases.append(("ackermann", drives.ackermann(0.15, 1.0, 0.7),
+                  tuple(v / 0.15 for v in (v_lr, v_rr, v_lf, v_rf)), [d_l, d_r], (0.6, 0.0, 0.6 * math.tan(0.3))))
+    od = cf.omnidrive(1.5, 0.4, 0.5, 0.5)
+    cases.append(("omnidrive", drives.omnidrive(r, 0.5), (od["v1"] / r, od["v2"] / r),
+                  [od["heading1"], od["heading2"]], (od["vx"], od["vy"], od["wz"])))
+    bk = cf.bicycle(0.2, -0.1, 0.6, 0.5, 0.8)
+    cases.append(("bicycle", drives.bicycle(0.3, 0.6, 0.5), (bk["v_front"] / 0.3, bk["v_rear"] / 0.3), [0.2, -0.1],
+                  (bk["vx"], bk["vy"], bk["wz"])))
+    gen = model("generic")  # omni-steer: a steerable wheel at (0.3, 0) and two tangential Swedish 90° wheels
+    twist = (0.2, -0.3, 0.6)
+    h_g, p_g = cf.steered_wheel(0.0, 0.3, 0.1, *twist)
+    cases.append(("generic", gen, (p_g, *(cf.omni_inverse(w.alpha, w.l, w.radius, *twist) for w in gen.wheels[1:])),
+                  [h_g], twist))
+    return cases
+
+
+def _held_truth(m, speeds, headings) -> Twist2D:
+    plant = Plant(m, INSTANT)
+    k = 0
+    for i, w in enumerate(m.wheels):  # steer first, standing still
+        if w.type.value == "steerable":
+            plant.command(i, 0.0, float(headings[k]))
+            k += 1
+    plant.step(0.01)
+    run(plant, 0.5, 0.01, speeds=[float(s) for s in speeds])
+    return plant.truth_twist
+
+
+@pytest.mark.parametrize(("name", "m", "speeds", "headings", "twist"),
+                         [pytest.param(*c, id=c[0]) for c in _closed_form_cases()])
+def test_truth_matches_the_closed_form_without_drive_model_forward(name, m, speeds, headings, twist, monkeypatch):
+    def forward(*_a, **_k):
+        raise AssertionError("the simulator's truth must not use DriveModel.forward")
+
+    monkeypatch.setattr(DriveModel, "forward", forward)
+    truth = _held_truth(m, speeds, headings)
+    assert (truth.vx, truth.vy, truth.wz) == pytest.approx(twist, abs=1e-9)
+
+
+def test_truth_is_the_same_in_millimetres():
+    # the same robot with every length × 1000 and the same wheel speeds: v × 1000, ω the same, a locked wheel too
+    m_m, m_mm = drives.steered(0.1, 0.4), drives.steered(100.0, 400.0)
+    sol = [cf.steered_wheel(w.alpha, 0.4, 0.1, 0.3, 0.2, -0.5) for w in m_m.wheels]
+    out = []
+    for m in (m_m, m_mm):
+        plant = Plant(m, INSTANT, Faults(lock_wheel=1))
+        for i, (h, _) in enumerate(sol):
+            plant.command(i, 0.0, h)
+        plant.step(0.01)
+        run(plant, 0.1, 0.01, speeds=[p for _, p in sol])
+        out.append(plant.truth_twist)
+    assert out[0].wz != pytest.approx(-0.5, abs=1e-3)  # the locked wheel changed the motion
+    assert (out[1].vx, out[1].vy, out[1].wz) == pytest.approx((1000 * out[0].vx, 1000 * out[0].vy, out[0].wz),
+                                                               rel=1e-9, abs=1e-9)

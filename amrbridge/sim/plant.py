@@ -19,10 +19,12 @@ The target ``u`` is the last setpoint only while the drive is :attr:`DriveState.
 - ESTOP: latched by :meth:`Plant.estop`. How it is released depends on the drive (:class:`EstopRelease`).
 
 Ground truth: each wheel's ground speed is its own speed, except a slipping wheel (``slip_scale`` × own speed)
-and a locked wheel (own speed 0, it skids: its ground contact is unknown, so weight 0 in the solve). The body
-twist is ``model.forward(ground_speeds, headings, weights)`` — least squares, so slip on a redundant drive
-gives the compromise motion — integrated with the exact SE(2) step. Faults change the truth, not the
-encoders (except that a locked wheel's encoder does not turn, and a stuck encoder stops counting).
+and a locked wheel (own speed 0: its contact holds unless the other wheels drag it). The body twist comes from
+the contact points' motion (:mod:`amrbridge.sim.ground`, derived apart from the bridge's
+``DriveModel.forward`` so that comparing odometry with it can find a kinematics bug) — a least-squares fit, so
+slip on a redundant drive gives the compromise motion — integrated with the exact SE(2) step. Faults change
+the truth, not the encoders (except that a locked wheel's encoder does not turn, and a stuck encoder stops
+counting).
 
 Times are plant time (the sum of the dt given to :meth:`step`); commands take effect at the next step, as
 firmware that latches its inputs at the start of each control cycle.
@@ -39,6 +41,7 @@ from amrbridge.can.protocol import FeedbackStatus
 from amrbridge.kinematics.model import DriveModel
 from amrbridge.kinematics.wheels import WheelType, wrap_angle
 from amrbridge.odometry import Integration, Pose2D, Twist2D, integrate
+from amrbridge.sim.ground import GroundTruth
 
 __all__ = ["DriveState", "EstopRelease", "Faults", "Plant", "PlantParams", "WheelState"]
 
@@ -135,12 +138,13 @@ class Plant:
 
     __slots__ = ("_angle", "_commanded", "_enabled", "_estop", "_faults", "_ground", "_heading", "_heading_cmd",
                  "_host_ok", "_last_estop", "_last_host", "_last_setpoint", "_model", "_n", "_params", "_pose",
-                 "_rate", "_speed", "_steer_idx", "_stuck_at", "_target", "_time", "_twist")
+                 "_rate", "_speed", "_steer_idx", "_stuck_at", "_target", "_time", "_truth", "_twist")
 
     def __init__(self, model: DriveModel, params: PlantParams | None = None, faults: Faults | None = None, *,
                  initial_angles: Sequence[float] | None = None) -> None:
         n = model.n_wheels
         self._model, self._n = model, n
+        self._truth = GroundTruth(model)
         self._params = params or PlantParams()
         self._steer_idx = tuple(i for i, w in enumerate(model.wheels) if w.type is WheelType.STEERABLE)
         angles = [0.0] * n if initial_angles is None else [float(a) for a in initial_angles]
@@ -277,13 +281,7 @@ class Plant:
         if not moving:  # standing still (steering on the spot moves no steerable standard wheel's mount)
             self._twist = Twist2D()
             return
-        weights = None
-        if f.lock_wheel is not None:
-            weights = [1.0] * self._n
-            weights[f.lock_wheel] = 0.0
-        fk = self._model.forward(ground, headings, weights)
-        vx, vy, wz = (float(v) for v in fk.twist)
-        self._twist = Twist2D(vx, vy, wz)
+        self._twist = Twist2D(*self._truth.twist(ground, headings))
         self._pose = integrate(self._pose, self._twist, dt, Integration.EXACT)
 
     def _step_steering(self, dt: float) -> list[float] | None:
