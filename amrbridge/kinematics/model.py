@@ -177,7 +177,7 @@ class DriveModel:
     _fk_res: tuple[tuple[float, ...], ...] | None = field(init=False, repr=False)
     _scale: np.ndarray = field(init=False, repr=False)
     _branches: tuple[tuple[np.ndarray, np.ndarray], ...] = field(init=False, repr=False)
-    _flip_sets: tuple[tuple[int, ...], ...] = field(init=False, repr=False)
+    _flip_sets: tuple[tuple[tuple[int, ...], bool], ...] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not self.wheels:
@@ -217,10 +217,10 @@ class DriveModel:
             basis = _null_space(constraint * self._scale)
             branches.append((constraint, (self._scale[:, None] * (basis @ basis.T)) / self._scale))
         set_(self, "_branches", tuple(branches))
-        # wheels that flip together: one set per coupled group, one per other steerable wheel
+        # wheels that flip together: one set per coupled group (parallel: one heading), one per other wheel
         slot = {self.wheels[i].name: k for k, i in enumerate(self._steer_idx)}
-        grouped = [tuple(slot[n] for n in g.wheels) for g in self.groups]
-        free = [(k,) for n, k in slot.items() if all(n not in g.wheels for g in self.groups)]
+        grouped = [(tuple(slot[n] for n in g.wheels), g.coupling is Coupling.PARALLEL) for g in self.groups]
+        free = [((k,), False) for n, k in slot.items() if all(n not in g.wheels for g in self.groups)]
         set_(self, "_flip_sets", tuple(grouped + free))
         if self._steer_idx or any(w.type is WheelType.CASTOR and w.measured for w in self.wheels):
             set_(self, "_fixed_a", None)
@@ -403,7 +403,8 @@ class DriveModel:
         wheel takes its rolling direction (the seed's atan2 angle) or the same + π with the speed reversed,
         by the flip rule of :mod:`amrbridge.kinematics.angles` within ``limits`` (default: the whole
         circle): nearest the current heading, or in [−π/2, π/2] when there is none. A coupled group flips
-        as one. A wheel whose mount point does not move keeps its current heading (brought inside
+        as one; a parallel group keeps one heading (a wheel moving the other way along it rolls backwards).
+        A wheel whose mount point does not move keeps its current heading (brought inside
         ``limits``), or without one its configured heading in [−π/2, π/2]. ``castor_angles`` is the
         current β of each castor (default: as configured).
         """
@@ -418,7 +419,7 @@ class DriveModel:
               else np.asarray(castor_angles, dtype=float))
         headings = np.zeros(len(self._steer_idx))
         unreachable: list[int] = []
-        for members in self._flip_sets:
+        for members, parallel in self._flip_sets:
             moving, wanted = [], []
             for k in members:
                 w = self.wheels[self._steer_idx[k]]
@@ -432,6 +433,8 @@ class DriveModel:
                     rest = flip([w.heading], None, rng)
                     headings[k] = rest.headings[0] if rest.inside else rng.clamp(w.heading)
             if moving:
+                if parallel:  # one heading for all: a wheel moving the other way along it rolls backwards
+                    wanted = [h if math.cos(h - wanted[0]) >= 0 else h + math.pi for h in wanted]
                 choice = flip(wanted, None if current is None else [float(current[k]) for k in moving], rng)
                 headings[moving] = choice.headings
                 if not choice.inside:
