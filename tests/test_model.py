@@ -242,3 +242,32 @@ def test_fast_forward_refuses_steered_drives():
     assert not model.fixed_geometry
     with pytest.raises(ValueError, match="without steering"):
         model.forward_fixed([1.0, 2.0, 3.0])
+
+
+def _scaled(kind: DriveType, k: float) -> DriveModel:
+    """The preset of ``build`` with every length × k (radius included)."""
+    preset = PRESETS[kind]
+    kw = {p.name: (p.default if p.default is not None else 0.4) for p in preset.params}
+    kw["wheel_radius"] = 0.1
+    return preset.build(**{n: v * k if p.unit == "m" else v for (n, v), p in zip(kw.items(), preset.params,
+                                                                                  strict=True)})
+
+
+@pytest.mark.parametrize("kind", ALL, ids=lambda k: k.value)
+@settings(max_examples=40, deadline=None)
+@given(speeds=st.lists(st.floats(-20, 20), min_size=6, max_size=6),
+       weights=st.lists(st.sampled_from([0.0, 0.5, 1.0]), min_size=6, max_size=6),
+       heads=st.lists(st.floats(-math.pi, math.pi), min_size=6, max_size=6), xi=twists)
+def test_forward_and_projection_do_not_depend_on_the_unit_of_length(kind, speeds, weights, heads, xi):
+    # the same robot in m and in mm, the same wheel speeds [rad/s]: every surface speed × 1000, so the twist
+    # must be (1000·vx, 1000·vy, wz) — also where a weight 0 leaves part of it unobservable (rank < 3)
+    m, mm = _scaled(kind, 1.0), _scaled(kind, 1000.0)
+    n, n_s = m.n_wheels, len(m.steerable)
+    steer = heads[:n_s] if n_s else None
+    a = m.forward(speeds[:n], steer, weights=weights[:n])
+    b = mm.forward(speeds[:n], steer, weights=weights[:n])
+    k = np.array([1000.0, 1000.0, 1.0])
+    np.testing.assert_allclose(b.twist, k * a.twist, rtol=1e-7, atol=1e-6)
+    assert b.rank == a.rank
+    np.testing.assert_allclose(mm.project_feasible(k * np.array(xi)), k * m.project_feasible(xi), rtol=1e-7,
+                               atol=1e-6)

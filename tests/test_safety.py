@@ -208,3 +208,17 @@ def test_tracking_check_allows_a_healthy_spin_up():
     tc.reset()
     flags = [f for k in range(150) for f in tc.update(k * 0.01, np.array([20.0]), np.array([0.0]))]
     assert flags and flags[0].wheel == "w"
+
+
+def test_steering_a_wheel_measured_outside_the_limits_is_commanded_inside_them():
+    # CROMSCI with limits ±1.0, wheels measured at 2.0 (e.g. at start-up): zero setpoints hold the nearer
+    # limit 1.0, and a command turns them from there (3 rad/s · 0.02 s = 0.06 rad per period)
+    model = drives.steered(0.1, 0.4)
+    g = gate(model, Limits(steering=SteeringLimits(min_angle=-1.0, max_angle=1.0, max_rate=3.0)))
+    g.headings = np.full(3, 2.0)
+    np.testing.assert_allclose(g.step(None, DT).steering, 1.0)
+    g.headings = np.full(3, 2.0)
+    out = g.step(np.array([0.3, 0.0, 0.0]), DT)  # straight ahead: heading 0
+    np.testing.assert_allclose(out.steering, 1.0 - 0.06, atol=1e-12)
+    # 0.94 rad from its heading the wheel drives at cos(0.94) of its speed, along the command
+    np.testing.assert_allclose(out.wheel_speeds, 3.0 * math.cos(0.94), atol=1e-9)

@@ -70,8 +70,11 @@ class CommandGate:
 
     def zero(self) -> GateOutput:
         self.reset()
-        n_s = len(self.model.steerable)
-        return GateOutput(np.zeros(self.model.n_wheels), self.headings.copy() if n_s else np.zeros(0), np.zeros(3))
+        return GateOutput(np.zeros(self.model.n_wheels), self._held_headings(), np.zeros(3))
+
+    def _held_headings(self) -> np.ndarray:
+        """The current headings as a zero setpoint holds them: inside the limits, in (−π, π]."""
+        return np.array([wrap_angle(self._range.clamp(float(h))) for h in self.headings])
 
     def step(self, twist: np.ndarray | None, dt: float, *, flagged: tuple[Action, ...] = ()) -> GateOutput:
         """One control period. ``flagged`` lists the actions of the slip checks flagged right now."""
