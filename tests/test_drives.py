@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from amrbridge.kinematics import closed_forms as cf
 from amrbridge.kinematics import drives
-from amrbridge.kinematics.wheels import wrap_angle
+from amrbridge.kinematics.angles import wrap_angle
 
 radius = st.floats(0.03, 0.5)
 length = st.floats(0.1, 2.0)

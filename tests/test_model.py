@@ -8,9 +8,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from amrbridge.kinematics import drives
+from amrbridge.kinematics.angles import wrap_angle
 from amrbridge.kinematics.drives import PRESETS, DriveType
 from amrbridge.kinematics.model import Coupling, DriveModel, SteeringGroup
-from amrbridge.kinematics.wheels import Wheel, WheelType, wrap_angle
+from amrbridge.kinematics.wheels import Wheel, WheelType
 
 
 def build(kind: DriveType, **over) -> DriveModel:

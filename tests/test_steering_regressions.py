@@ -13,8 +13,9 @@ from amrbridge.cli import main
 from amrbridge.config import load_config
 from amrbridge.kinematics import closed_forms as cf
 from amrbridge.kinematics import drives
+from amrbridge.kinematics.angles import wrap_angle
 from amrbridge.kinematics.model import Coupling, DriveModel, SteeringGroup
-from amrbridge.kinematics.wheels import Wheel, WheelType, wrap_angle
+from amrbridge.kinematics.wheels import Wheel, WheelType
 from amrbridge.safety import CommandGate, Limits, Safety
 from amrbridge.safety.config import SteeringLimits
 from amrbridge.sim.plant import Plant, PlantParams

@@ -121,16 +121,19 @@ def flip(wanted: Sequence[float], current: Sequence[float] | None, rng: HeadingR
     best: Flip | None = None
     best_turn = math.inf
     for sign, offset in ((1.0, 0.0), (-1.0, math.pi)):
-        placed = [rng.place(h + offset) for h in wanted]
-        if any(p is None for p in placed):
-            continue
-        heads = tuple(float(p) for p in placed)  # type: ignore[arg-type]
-        if current is None:  # the representation in [−π/2, π/2]: nearest rolling straight forward
-            turn = max(abs(h) for h in heads)
+        heads = []
+        for h in wanted:
+            p = rng.place(h + offset)
+            if p is None:
+                break
+            heads.append(p)
         else:
-            turn = max(abs(rng.path(c, h)) for c, h in zip(current, heads, strict=True))
-        if turn < best_turn - ANGLE_EPS:
-            best, best_turn = Flip(heads, sign, True), turn
+            if current is None:  # the representation in [−π/2, π/2]: nearest rolling straight forward
+                turn = max(abs(h) for h in heads)
+            else:
+                turn = max(abs(rng.path(c, h)) for c, h in zip(current, heads, strict=True))
+            if turn < best_turn - ANGLE_EPS:
+                best, best_turn = Flip(tuple(heads), sign, True), turn
     if best is not None:
         return best
     # neither fits the range: report the choice the whole circle would make, marked outside

@@ -417,7 +417,8 @@ class DriveModel:
         rng = FULL_CIRCLE if limits is None else limits
         cb = (np.array([w.beta for w in self.castors]) if castor_angles is None
               else np.asarray(castor_angles, dtype=float))
-        headings = np.zeros(len(self._steer_idx))
+        headings = [0.0] * len(self._steer_idx)
+        cur = None if current is None else current.tolist()
         unreachable: list[int] = []
         for members, parallel in self._flip_sets:
             moving, wanted = [], []
@@ -427,16 +428,17 @@ class DriveModel:
                 if h is not None:
                     moving.append(k)
                     wanted.append(h)
-                elif current is not None:
-                    headings[k] = rng.clamp(float(current[k]))
+                elif cur is not None:
+                    headings[k] = rng.clamp(cur[k])
                 else:
                     rest = flip([w.heading], None, rng)
                     headings[k] = rest.headings[0] if rest.inside else rng.clamp(w.heading)
             if moving:
                 if parallel:  # one heading for all: a wheel moving the other way along it rolls backwards
                     wanted = [h if math.cos(h - wanted[0]) >= 0 else h + math.pi for h in wanted]
-                choice = flip(wanted, None if current is None else [float(current[k]) for k in moving], rng)
-                headings[moving] = choice.headings
+                choice = flip(wanted, None if cur is None else [cur[k] for k in moving], rng)
+                for k, h in zip(moving, choice.headings, strict=True):
+                    headings[k] = h
                 if not choice.inside:
                     unreachable += moving
         speeds = np.zeros(self.n_wheels)
@@ -444,7 +446,7 @@ class DriveModel:
         k_s = k_c = 0
         for i, w in enumerate(self.wheels):
             if w.type is WheelType.STEERABLE:
-                beta = beta_from_heading(w.alpha, float(headings[k_s]))
+                beta = beta_from_heading(w.alpha, headings[k_s])
                 speeds[i] = float(rolling_row(w, beta) @ xi) / w.radius
                 k_s += 1
             elif w.type is WheelType.CASTOR:
@@ -457,7 +459,7 @@ class DriveModel:
                 speeds[i] = math.hypot(vx, vy) / w.radius
             else:  # fixed, swedish
                 speeds[i] = float(rolling_row(w) @ xi) / rolling_gain(w)
-        return InverseResult(wheel_speeds=speeds, steering=headings, castor_rates=rates,
+        return InverseResult(wheel_speeds=speeds, steering=np.array(headings), castor_rates=rates,
                              sliding_residual=self.infeasibility(xi), unreachable=tuple(sorted(unreachable)))
 
     # ------------------------------------------------------------------ feasibility

@@ -38,8 +38,9 @@ from dataclasses import dataclass
 from enum import Enum
 
 from amrbridge.can.protocol import FeedbackStatus
+from amrbridge.kinematics.angles import wrap_angle
 from amrbridge.kinematics.model import DriveModel
-from amrbridge.kinematics.wheels import WheelType, wrap_angle
+from amrbridge.kinematics.wheels import WheelType
 from amrbridge.odometry import Integration, Pose2D, Twist2D, integrate
 from amrbridge.sim.ground import GroundTruth
 
