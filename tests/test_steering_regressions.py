@@ -192,3 +192,25 @@ def test_issue10_7_a_kinematics_bug_in_drive_model_forward_shows_against_the_tru
     assert plant.truth_twist.wz == pytest.approx(0.8, abs=1e-12)  # the closed form
     odometry = model.forward([plant.encoder(i)[1] for i in range(2)]).twist
     assert odometry[2] == pytest.approx(0.84) and abs(odometry[2] - plant.truth_twist.wz) > 0.03
+
+
+def test_issue10_3_kinematics_inverse_uses_the_current_headings_and_the_configured_limits(tmp_path, capsys):
+    def inverse(limits, *argv):
+        cfg = tmp_path / "cromsci.yaml"
+        cfg.write_text((CONFIG / "steered.yaml").read_text() + f"limits: {{steering: {limits}}}\n")
+        code = main(["kinematics", "--config", str(cfg), "inverse", *argv])
+        out, err = capsys.readouterr()
+        return code, (json.loads(out) if code == 0 else err)
+
+    # straight ahead (heading 0) from wheels at 3.0: the flip π is 0.14 away, 0 is 3.0 away → π, rolling back
+    _, out = inverse("{}", "--vx", "0.3", "--steering=3.0,3.0,3.0")
+    assert out["steering"] == pytest.approx([math.pi] * 3) and out["wheel_speeds"] == pytest.approx([-3.0] * 3)
+    # sideways right (heading −π/2) with limits [−0.5, 3.1]: only its flip π/2 fits
+    _, out = inverse("{min_angle: -0.5, max_angle: 3.1}", "--vy=-0.3")
+    assert out["steering"] == pytest.approx([math.pi / 2] * 3) and out["unreachable"] == []
+    assert out["wheel_speeds"] == pytest.approx([-3.0] * 3)
+    # straight ahead with limits [0.2, 0.4]: neither 0 nor π fits, every wheel is named
+    _, out = inverse("{min_angle: 0.2, max_angle: 0.4}", "--vx", "0.3")
+    assert out["unreachable"] == ["w1", "w2", "w3"]
+    code, err = inverse("{}", "--vx", "0.3", "--steering=0,0")
+    assert code == 2 and "expected 3 values" in err
