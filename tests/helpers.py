@@ -43,3 +43,14 @@ def wait_until(predicate: Callable[[], object], timeout: float = 15.0, step: flo
             return True
         time.sleep(step)
     return bool(predicate())
+
+
+def without_limits(path: str | Path) -> str:
+    """A shipped config's YAML text without its ``limits:`` section (the shipped configs carry realistic
+    limits; a test that checks geometry alone, or adds the limits it needs, starts from this)."""
+    import yaml
+
+    data = yaml.safe_load(Path(path).read_text())
+    data.pop("limits", None)
+    return yaml.safe_dump(data, sort_keys=False)
+

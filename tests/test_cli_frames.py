@@ -18,6 +18,7 @@ import yaml
 from amrbridge.can.protocol import compile_protocol
 from amrbridge.cli import main
 from amrbridge.config import load_config
+from tests.helpers import without_limits
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = ROOT / "config"
@@ -32,11 +33,9 @@ def run(capsys, *argv):
 
 
 def unlimited_text(name: str) -> str:
-    """config/NAME without its ``limits:`` section (the shipped configs have realistic limits; these tests
-    check inverse kinematics and the gate's stages on geometry alone, or add the limits they need)."""
-    data = yaml.safe_load((CFG / name).read_text())
-    data.pop("limits", None)
-    return yaml.safe_dump(data, sort_keys=False)
+    """config/NAME without its ``limits:`` section (these tests check inverse kinematics and the gate's stages
+    on geometry alone, or add the limits they need)."""
+    return without_limits(CFG / name)
 
 
 def frames(capsys, tmp_path, config, *args):

@@ -8,9 +8,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from amrbridge.kinematics import drives
+from amrbridge.kinematics.angles import wrap_angle
 from amrbridge.kinematics.drives import PRESETS, DriveType
 from amrbridge.kinematics.model import Coupling, DriveModel, SteeringGroup
-from amrbridge.kinematics.wheels import Wheel, WheelType, wrap_angle
+from amrbridge.kinematics.wheels import Wheel, WheelType
 
 
 def build(kind: DriveType, **over) -> DriveModel:
@@ -63,10 +64,14 @@ def test_flip_rule_never_turns_more_than_90_degrees(kind, xi, current):
     n = len(model.steerable)
     cur = np.full(n, current)
     inv = model.inverse(twist, steering=cur)
-    for h in inv.steering:
-        assert abs(wrap_angle(h - current)) <= math.pi / 2 + 1e-12
-    fresh = model.inverse(twist)  # a fresh inverse starts from headings 0
-    assert np.all(np.abs(fresh.steering) <= math.pi / 2 + 1e-12)
+    turns = [abs(wrap_angle(h - current)) for h in inv.steering]
+    if not model.groups:  # a free wheel takes the representation within 90°
+        assert max(turns) <= math.pi / 2 + 1e-12
+    else:  # a coupled group flips as one: its largest turn is no larger than with the other representation
+        assert max(turns) <= max(math.pi - t for t in turns) + 1e-9
+    fresh = model.inverse(twist)  # no current heading: the representation in [−π/2, π/2]
+    if not model.groups:
+        assert np.all(np.abs(fresh.steering) <= math.pi / 2 + 1e-12)
     # flipping does not change what the wheel does on the ground: FK still gives the twist
     fk = model.forward(inv.wheel_speeds, inv.steering)
     np.testing.assert_allclose(fk.twist, twist, atol=1e-9)
@@ -238,3 +243,32 @@ def test_fast_forward_refuses_steered_drives():
     assert not model.fixed_geometry
     with pytest.raises(ValueError, match="without steering"):
         model.forward_fixed([1.0, 2.0, 3.0])
+
+
+def _scaled(kind: DriveType, k: float) -> DriveModel:
+    """The preset of ``build`` with every length × k (radius included)."""
+    preset = PRESETS[kind]
+    kw = {p.name: (p.default if p.default is not None else 0.4) for p in preset.params}
+    kw["wheel_radius"] = 0.1
+    return preset.build(**{n: v * k if p.unit == "m" else v for (n, v), p in zip(kw.items(), preset.params,
+                                                                                  strict=True)})
+
+
+@pytest.mark.parametrize("kind", ALL, ids=lambda k: k.value)
+@settings(max_examples=40, deadline=None)
+@given(speeds=st.lists(st.floats(-20, 20), min_size=6, max_size=6),
+       weights=st.lists(st.sampled_from([0.0, 0.5, 1.0]), min_size=6, max_size=6),
+       heads=st.lists(st.floats(-math.pi, math.pi), min_size=6, max_size=6), xi=twists)
+def test_forward_and_projection_do_not_depend_on_the_unit_of_length(kind, speeds, weights, heads, xi):
+    # the same robot in m and in mm, the same wheel speeds [rad/s]: every surface speed × 1000, so the twist
+    # must be (1000·vx, 1000·vy, wz) — also where a weight 0 leaves part of it unobservable (rank < 3)
+    m, mm = _scaled(kind, 1.0), _scaled(kind, 1000.0)
+    n, n_s = m.n_wheels, len(m.steerable)
+    steer = heads[:n_s] if n_s else None
+    a = m.forward(speeds[:n], steer, weights=weights[:n])
+    b = mm.forward(speeds[:n], steer, weights=weights[:n])
+    k = np.array([1000.0, 1000.0, 1.0])
+    np.testing.assert_allclose(b.twist, k * a.twist, rtol=1e-7, atol=1e-6)
+    assert b.rank == a.rank
+    np.testing.assert_allclose(mm.project_feasible(k * np.array(xi)), k * m.project_feasible(xi), rtol=1e-7,
+                               atol=1e-6)

@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass
 from enum import Enum
 
+from amrbridge.kinematics.angles import HeadingRange
 from amrbridge.safety.limits import AxisLimits
 from amrbridge.schema import Invalid, angle, spec
 
@@ -50,6 +51,7 @@ class SteeringLimits:
         lo, hi = self.min_angle, self.max_angle
         if lo is not None and hi is not None and lo > hi:
             raise Invalid(f"min_angle {lo:g} rad > max_angle {hi:g} rad: no heading is allowed", path="min_angle")
+        HeadingRange.of(lo, hi)  # within [−π, π] (raises ValueError: the loader places it)
 
 
 @dataclass(frozen=True)
