@@ -17,6 +17,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="run the drive firmware simulator in-process (always on without --config)")
     p.add_argument("--quiet", "-q", action="store_true", help="no status line every second")
     p.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
+    p.add_argument("--record-can", metavar="FILE", default=None,  # recording hook (issue 14)
+                   help="write every frame on the bus to FILE (candump .log, .asc, .blf by suffix)")
 
 
 async def serve(args: argparse.Namespace) -> int:
@@ -33,7 +35,7 @@ async def serve(args: argparse.Namespace) -> int:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, bridge.stop)
-    async with bridge:
+    async with _recording(args, cfg), bridge:  # recording hook (issue 14): opened before, closed after the bridge
         if not args.quiet:
             print(f"amrbridge: {cfg.drive.type.value} robot '{cfg.robot.name}' on {cfg.can.interface}:"
                   f"{cfg.can.channel}{' with the built-in firmware simulator' if simulate else ''}; "
@@ -41,6 +43,17 @@ async def serve(args: argparse.Namespace) -> int:
                   f"Ctrl-C to stop", flush=True)
         await bridge.run()
     return 0
+
+
+def _recording(args: argparse.Namespace, cfg):
+    """``--record-can``: the raw traffic of the bridge's channel (amrbridge/can/recorder.py), else nothing."""
+    import contextlib
+
+    if args.record_can is None:
+        return contextlib.nullcontext()
+    from amrbridge.can.recorder import CanRecorder
+
+    return CanRecorder(args.record_can, cfg.can)
 
 
 def main(args: argparse.Namespace) -> int:
