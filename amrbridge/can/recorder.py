@@ -52,11 +52,11 @@ class CanRecorder:
         self._bus: can.BusABC | None = None
         self._writer: Any = None
         self._notifier: can.Notifier | None = None
-        self._counter = _Counter()
+        self._tee: _Tee | None = None
 
     @property
     def frames(self) -> int:
-        return self._counter.n
+        return 0 if self._tee is None else self._tee.n
 
     def start(self) -> CanRecorder:
         """Open the listening handle and the writer.
@@ -72,7 +72,8 @@ class CanRecorder:
                 self._writer = can.Logger(self.path)
             except OSError as exc:
                 raise ConfigError(f"{self.path}: {exc.strerror or exc}", path="--record-can") from None
-            self._notifier = can.Notifier(self._bus, [self._writer, self._counter], timeout=0.1)
+            self._tee = _Tee(self._writer)
+            self._notifier = can.Notifier(self._bus, [self._tee], timeout=0.1)
         except BaseException:
             self.stop()
             raise
@@ -85,10 +86,10 @@ class CanRecorder:
             notifier.stop()
         writer, self._writer = self._writer, None
         if writer is not None:
-            with contextlib.suppress(can.CanError, OSError, ValueError):  # what arrived after the last read
-                while (msg := self._bus.recv(0.0)) is not None:
-                    writer(msg)
-                    self._counter(msg)
+            if self._bus is not None and self._tee is not None:
+                with contextlib.suppress(can.CanError, OSError, ValueError):  # what came after the last read
+                    while (msg := self._bus.recv(0.0)) is not None:
+                        self._tee(msg)
             writer.stop()
         bus, self._bus = self._bus, None
         if bus is not None:
@@ -110,9 +111,17 @@ class CanRecorder:
         await asyncio.to_thread(self.stop)  # joins the notifier's thread: not on the loop's time
 
 
-class _Counter(can.Listener):
-    def __init__(self) -> None:
+class _Tee(can.Listener):
+    """Counts and forwards to the writer; its ``stop`` (called by ``Notifier.stop``) leaves the writer open
+    so that the frames still queued on the handle are written too."""
+
+    def __init__(self, writer: Any) -> None:
+        self.writer = writer
         self.n = 0
 
     def on_message_received(self, msg: can.Message) -> None:
+        self.writer.on_message_received(msg)
         self.n += 1
+
+    def stop(self) -> None:
+        pass

@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("sim_cmd", "the drive firmware simulator on a CAN bus"),
     "frames": ("frames_cmd", "dry run of the command path: setpoint frames in candump format"),
     "replay": ("replay_cmd", "odometry from a recorded CAN log (candump .log, .asc, .blf)"),
+    "record": ("record_cmd", "record a robot's pose, odom, wheels, status and commands from Zenoh to MCAP"),
     "calibrate": ("calibrate_cmd", "drive geometry from UMBmark square runs or a fit against reference poses"),
 }
 

@@ -32,6 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                               "optionally .gz)")
     p.add_argument("--csv", metavar="OUT.csv", default=None, help="write the trajectory as CSV")
     p.add_argument("--plot", metavar="OUT.png", default=None, help="write a PNG of the path (matplotlib)")
+    p.add_argument("--mcap", metavar="OUT.mcap", default=None,  # recording hook (issue 14): amrbridge/bag.py
+                   help="write the trajectory as rosbag2 MCAP (nav_msgs/Odometry + PoseStamped per step)")
     p.add_argument("--progress", action="store_true", help="progress bar on stderr even if it is no TTY")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.add_argument("--exact", action="store_true",
@@ -78,6 +80,10 @@ def main(args: argparse.Namespace) -> int:
         write_csv(result, args.csv, UsageError)
     if plt is not None:
         write_plot(result, args.plot, plt, title=f"{cfg.robot.name}: {path.name}", usage_error=UsageError)
+    if args.mcap:  # recording hook (issue 14)
+        from amrbridge.bag import write_trajectory
+
+        write_trajectory(args.mcap, result, cfg.key_prefix, cfg.control.frame_id, cfg.control.child_frame_id)
     print_json(result.summary())
     return 0
 
