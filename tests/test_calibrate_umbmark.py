@@ -235,3 +235,55 @@ def test_no_answer_on_stdin_is_a_usage_error(monkeypatch):
     monkeypatch.setattr("sys.stdin", io.StringIO(""))
     with pytest.raises(UsageError, match="no answer on stdin"):
         prompt_ready("cw run 1/5")
+
+
+# ---------------------------------------------------------------------------------------------- guided, abuse
+class FakeSession:
+    """Just enough of a Declared Zenoh session: publishers record, subscribers keep their callback."""
+
+    def __init__(self):
+        self.session = self
+        self.sent: list[dict] = []
+        self.subscribers = {}
+
+    def keep(self, entity):
+        return entity
+
+    def declare_publisher(self, key, **kw):
+        outer = self
+
+        class Pub:
+            def put(self, payload):
+                outer.sent.append(json.loads(payload))
+
+        return Pub()
+
+    def declare_subscriber(self, key, cb):
+        self.subscribers[key] = cb
+        return object()
+
+
+async def test_a_stale_pose_stream_stops_the_robot():
+    import asyncio
+
+    from amrbridge.cli.calibrate_cmd import RobotLink
+    from amrbridge.errors import LinkError
+
+    fake = FakeSession()
+    robot = RobotLink(fake, "amr/r1", asyncio.get_running_loop())
+    robot.on_pose(b'{"x":0,"y":0,"theta":0,"vx":0,"vy":0,"wz":0}', "application/json", False)
+    with pytest.raises(LinkError, match="no pose"):
+        await robot.leg((0.0, 0.0, 0.0), 1.0, 0.5)  # the odometry never moves on: after 0.5 s it gives up
+    moving = [c for c in fake.sent if c["vx"] or c["wz"]]
+    assert moving and fake.sent[-3:] == [{"vx": 0.0, "vy": 0.0, "wz": 0.0}] * 3
+
+
+async def test_garbage_poses_do_not_count_as_fresh():
+    import asyncio
+
+    from amrbridge.cli.calibrate_cmd import RobotLink
+
+    robot = RobotLink(FakeSession(), "amr/r1", asyncio.get_running_loop())
+    for data in (b"not json", b'{"x": 1}', b'{"x":NaN,"y":0,"theta":0,"vx":0,"vy":0,"wz":0}', b"[]"):
+        robot.on_pose(data, "application/json", False)
+    assert robot.pose == (0.0, 0.0, 0.0) and not robot.has_pose

@@ -37,6 +37,7 @@ DEFAULT_RUNS = 5  # per direction, the paper's
 CONTROL_PERIOD = 0.02  # s between commands of the guided runs
 AT_REST = 1e-3  # m/s, rad/s: the odometry's twist below this for REST_SAMPLES poses is "stopped"
 REST_SAMPLES = 5
+STALE_POSE = 0.5  # s: no pose for this long while driving → zero command, the run is aborted
 
 
 def point(text: str) -> tuple[float, float]:
@@ -255,6 +256,7 @@ async def guided_runs(args: argparse.Namespace, ready: Callable[[str], Any],
         plan.append(("straight", 0))
     loop = asyncio.get_running_loop()
     session = Declared(await asyncio.to_thread(open_client, args))
+    robot = None
     try:
         robot = RobotLink(session, prefix_of(args), loop)
         for kind, k in plan:
@@ -275,6 +277,8 @@ async def guided_runs(args: argparse.Namespace, ready: Callable[[str], Any],
             else:
                 (out.cw if kind == "cw" else out.ccw).append(offset)
     finally:
+        if robot is not None:  # whatever ended the runs (an error, Ctrl-C): the last command is a zero
+            robot.halt()
         session.close()
     return out
 
@@ -319,13 +323,20 @@ class RobotLink:
 
         self.pose: Pose = (0.0, 0.0, 0.0)
         self.twist = (0.0, 0.0, 0.0)
+        self._loop = loop
+        self._rx = -math.inf  # loop time of the last valid pose
         self._have_pose = asyncio.Event()
         self._pub = session.keep(session.session.declare_publisher(
             f"{prefix}/cmd_vel", encoding=zenoh.Encoding.APPLICATION_JSON))
-        session.keep(session.session.declare_subscriber(f"{prefix}/pose", to_loop(loop, self._on_pose)))
+        session.keep(session.session.declare_subscriber(f"{prefix}/pose", to_loop(loop, self.on_pose)))
         self.prefix = prefix
 
-    def _on_pose(self, data: bytes, encoding: str, delete: bool) -> None:
+    @property
+    def has_pose(self) -> bool:
+        return self._have_pose.is_set()
+
+    def on_pose(self, data: bytes, encoding: str, delete: bool) -> None:
+        """A ``…/pose`` sample (on the loop): kept if it is the bridge's JSON with finite numbers."""
         from amrbridge.cli.pose_cmd import parse_json
 
         value = None if delete else parse_json(data, encoding, dict)
@@ -336,6 +347,7 @@ class RobotLink:
             return
         if all(map(math.isfinite, pose + twist)):
             self.pose, self.twist = pose, twist  # type: ignore[assignment]
+            self._rx = self._loop.time()
             self._have_pose.set()
 
     async def first_pose(self, timeout: float = 10.0) -> None:
@@ -347,7 +359,24 @@ class RobotLink:
             raise LinkError(f"no pose on {self.prefix}/pose within {timeout:g} s: is the bridge running?") from None
 
     def command(self, vx: float, wz: float) -> None:
+        """Publish a command, but only a zero one unless the odometry is fresh (a stale pose stream would
+        leave the robot driving on a command nobody checks any more).
+
+        Raises:
+            LinkError: no pose for :data:`STALE_POSE` s (after sending a zero command).
+        """
+        if (vx or wz) and self._loop.time() - self._rx > STALE_POSE:
+            self.halt()
+            from amrbridge.errors import LinkError
+
+            raise LinkError(f"no pose on {self.prefix}/pose for {STALE_POSE:g} s while driving: run aborted, "
+                            "robot stopped")
         self._pub.put(json.dumps({"vx": vx, "vy": 0.0, "wz": wz}))
+
+    def halt(self) -> None:
+        """Zero commands (three: one lost sample does not keep the robot moving until the bridge's timeout)."""
+        for _ in range(3):
+            self._pub.put(json.dumps({"vx": 0.0, "vy": 0.0, "wz": 0.0}))
 
     async def rest(self, timeout: float = 10.0) -> None:
         """Zero commands until the odometry's twist has been ≈ 0 for a few poses."""
@@ -359,9 +388,26 @@ class RobotLink:
             await asyncio.sleep(CONTROL_PERIOD)
             still = still + 1 if max(map(abs, self.twist)) < AT_REST else 0
 
+    def _deadline(self, nominal: float):
+        """A check that raises (after a zero command) once a segment took 3× its nominal time + 10 s: a robot
+        that does not get there (blocked, e-stopped) is not pushed on for ever."""
+        end = self._loop.time() + 3.0 * nominal + 10.0
+
+        def check() -> None:
+            if self._loop.time() > end:
+                self.halt()
+                from amrbridge.errors import LinkError
+
+                raise LinkError("the robot did not reach the end of a segment in time (blocked? e-stop?): run "
+                                "aborted, robot stopped")
+
+        return check
+
     async def leg(self, frame: Pose, length: float, speed: float) -> None:
         """Drive along the x axis of ``frame`` (odometric) until x = length."""
+        late = self._deadline(length / speed)
         while True:
+            late()
             x, y, th = relative(frame, self.pose)
             remaining = length - x
             if remaining <= 0:
@@ -374,7 +420,9 @@ class RobotLink:
 
     async def turn(self, heading: float, sign: int, rate: float) -> None:
         """Turn on the spot (direction ``sign``) to the odometric ``heading``."""
+        late = self._deadline((math.pi / 2) / rate)
         while True:
+            late()
             remaining = sign * _wrap(heading - self.pose[2])
             if remaining <= 0:
                 break
