@@ -43,10 +43,11 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
-from cantools.database.conversion import IdentityConversion
 
-from amrbridge.can.fastdecode import _J1850, RangeViolation, _Bits, _Field, _layout, _needs_check, _scaling
-from amrbridge.can.protocol import _CHECKED, EXT_FLAG, TAU, FeedbackKind, Protocol
+from amrbridge.can.fastdecode import CRC8_SAE_J1850_TABLE as _J1850
+from amrbridge.can.fastdecode import RangeViolation, signal_layout
+from amrbridge.can.protocol import EXT_FLAG, TAU, FeedbackKind, Protocol
+from amrbridge.can.protocol.compiler import CHECKED_ROLES as _CHECKED
 from amrbridge.estimator import JUMP_WINDOW, MIN_STEP
 from amrbridge.kinematics.model import DriveModel
 from amrbridge.kinematics.wheels import WheelType
@@ -367,7 +368,7 @@ def _sources(protocol: Protocol, model: DriveModel) -> list[_Source]:
             raise NotApplicable(f"{message.name}: steering feedback")
         signals = {s.name: s for s in message.signals}
         checked = tuple((signals[r.signal], b) for k, r in rx.roles.items()
-                        if k in _CHECKED and (b := _needs_check(signals[r.signal])) is not None)
+                        if k in _CHECKED and (b := signal_layout(signals[r.signal], checked=True).bounds) is not None)
         position = velocity = ticks = None
         factor = velocity_factor = 0.0
         if rx.kind is FeedbackKind.ENCODER:
@@ -448,20 +449,19 @@ def _values(rows: np.ndarray, signal, src: _Source) -> np.ndarray:
     """Physical values of ``signal`` in every row, as the compiled decoder computes them: the raw field
     (numpy dtype = struct code), then ``raw * scale + offset`` with cantools' conversion. The first and
     last rows are cross-checked against the decoder itself."""
-    lay = _layout(signal)
-    if isinstance(lay, _Field) and not (lay.size == 8 and not signal.is_float):  # int64: beyond float64's 2**53
+    lay = signal_layout(signal)
+    if lay is not None and lay.is_field and not (lay.size == 8 and not signal.is_float):  # int64: beyond 2**53
         raw = np.ndarray((len(rows),), np.dtype((lay.order or "") + lay.code), buffer=rows, offset=lay.byte,
                          strides=(rows.strides[0],))
         raw = raw.astype(np.float64 if signal.is_float else np.int64)
-    elif isinstance(lay, _Bits):
+    elif lay is not None and not lay.is_field:
         raw = (rows[:, lay.byte].astype(np.int64) >> lay.shift) & ((1 << lay.length) - 1)
         if lay.signed:
             sign = 1 << (lay.length - 1)
             raw = (raw ^ sign) - sign
     else:
         raise NotApplicable(f"{src.name}: signal {signal.name} is not a byte-aligned field or in one byte")
-    conv = _scaling(signal)
-    value = raw if isinstance(conv, IdentityConversion) else raw * conv.scale + conv.offset
+    value = raw if lay.identity else raw * lay.scale + lay.offset
     names = src.frame.decoder.names
     for i in (0, -1):
         try:

@@ -9,6 +9,9 @@ floats (little and/or big endian) and bit fields inside a single byte (flags, en
 ``struct.Struct.unpack`` per byte order plus generated arithmetic (~0.3 µs for ENC_FB_n, against ~3 µs for
 ``cantools.Message.decode`` with its C bitstruct). Anything else (multiplexed messages, fields straddling
 bytes, 24-bit integers) falls back to ``cantools.Message.decode``, with the same result and range checks.
+
+Each fast decoder also publishes its :class:`SignalLayout` per signal (where the raw value sits, how it is
+scaled, which range it checks): the batch executor reads whole logs with numpy views from the same layouts.
 """
 
 from __future__ import annotations
@@ -17,18 +20,23 @@ import struct
 import sys
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
-from cantools.database.can.message import Message
-from cantools.database.conversion import BaseConversion, IdentityConversion
+if TYPE_CHECKING:  # cantools is needed to compile a decoder, not to run one
+    from cantools.database.can.message import Message
 
 FLOAT_MAX = sys.float_info.max
 
 __all__ = [
+    "CRC8_SAE_J1850_TABLE",
     "Decoder",
     "RangeViolation",
+    "SignalLayout",
     "compile_decoder",
     "crc8_sae_j1850",
+    "crc8_sae_j1850_state",
     "make_crc8_sae_j1850",
+    "signal_layout",
 ]
 
 
@@ -41,9 +49,39 @@ class RangeViolation(ValueError):
 
 
 @dataclass(frozen=True, slots=True)
+class SignalLayout:
+    """Where one signal's raw value sits in the payload and how the decoder makes it physical.
+
+    A byte-aligned field: ``code`` is its struct code (``b B h H i I q Q f d``), ``order`` ``"<"`` or ``">"``
+    (None for a single byte), ``size`` bytes from ``byte``. A bit field inside the single byte ``byte``:
+    ``code`` None, raw = ``(data[byte] >> shift) & (2**length - 1)``, two's complement if ``signed``.
+    Physical value = ``raw * scale + offset`` (unless ``identity``: the raw value as it is). ``bounds`` is the
+    range the decoder checks (cantools' tolerance of scale · 1e-6 included), None when it checks none."""
+
+    name: str
+    byte: int
+    size: int
+    code: str | None
+    order: str | None
+    shift: int
+    length: int
+    signed: bool
+    is_float: bool
+    scale: float  # as cantools' conversion has it (an int for integer scaling)
+    offset: float
+    identity: bool
+    bounds: tuple[float, float] | None
+
+    @property
+    def is_field(self) -> bool:
+        return self.code is not None
+
+
+@dataclass(frozen=True, slots=True)
 class Decoder:
     """``unpack(data) -> tuple`` of physical signal values in ``names`` order (``data`` must be exactly
-    ``length`` bytes). ``fast`` is False for the cantools fallback; ``source`` is the generated code."""
+    ``length`` bytes). ``fast`` is False for the cantools fallback; ``source`` is the generated code;
+    ``layouts`` the :class:`SignalLayout` of each signal (in ``names`` order; None for the fallback)."""
 
     message: str
     names: tuple[str, ...]
@@ -51,6 +89,7 @@ class Decoder:
     unpack: Callable[[bytes], tuple]
     fast: bool
     source: str | None
+    layouts: tuple[SignalLayout, ...] | None = None
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -61,29 +100,18 @@ _INT_CODES = {8: "b", 16: "h", 32: "i", 64: "q"}
 _FLOAT_CODES = {32: "f", 64: "d"}
 
 
-@dataclass(frozen=True, slots=True)
-class _Field:
-    """A byte-aligned field unpacked by struct directly."""
-
-    byte: int
-    size: int
-    code: str
-    order: str | None  # "<", ">" or None for single bytes
-
-
-@dataclass(frozen=True, slots=True)
-class _Bits:
-    """A bit field inside the single byte ``byte``: ``(b >> shift) & mask``, sign-extended if signed."""
-
-    byte: int
-    shift: int
-    length: int
-    signed: bool
-
-
-def _layout(signal) -> _Field | _Bits | None:
+def signal_layout(signal: Any, *, checked: bool = False) -> SignalLayout | None:
+    """The layout of a cantools signal, or None when the fast path does not cover it (a field straddling
+    bytes, a 24-bit integer, a 16-bit float). ``checked``: the decoder range-checks it."""
     start, length = signal.start, signal.length
     big = signal.byte_order == "big_endian"
+    conv = _scaling(signal)
+    from cantools.database.conversion import IdentityConversion
+
+    identity = isinstance(conv, IdentityConversion)
+    bounds = _needs_check(signal) if checked else None
+    common = dict(name=signal.name, signed=signal.is_signed, is_float=signal.is_float,
+                  scale=conv.scale, offset=conv.offset, identity=identity, bounds=bounds)
     if signal.is_float:
         code = _FLOAT_CODES.get(length)
         if code is None:
@@ -93,22 +121,25 @@ def _layout(signal) -> _Field | _Bits | None:
         if code is not None and not signal.is_signed:
             code = code.upper()
     if code is not None and start % 8 == (7 if big else 0):
-        return _Field(start // 8, length // 8, code, (">" if big else "<") if length > 8 else None)
+        return SignalLayout(byte=start // 8, size=length // 8, code=code,
+                            order=(">" if big else "<") if length > 8 else None, shift=0, length=length, **common)
     if signal.is_float:
         return None
     lsb = start % 8 - length + 1 if big else start % 8
     if lsb < 0 or lsb + length > 8:
         return None  # straddles a byte boundary
-    return _Bits(start // 8, lsb, length, signal.is_signed)
+    return SignalLayout(byte=start // 8, size=1, code=None, order=None, shift=lsb, length=length, **common)
 
 
-def _scaling(signal) -> BaseConversion:
+def _scaling(signal: Any) -> Any:
     """The conversion cantools applies with ``decode_choices=False`` (value tables ignored)."""
+    from cantools.database.conversion import BaseConversion
+
     return BaseConversion.factory(scale=signal.scale, offset=signal.offset, choices=None,
                                   is_float=signal.is_float)
 
 
-def _needs_check(signal) -> tuple[float, float] | None:
+def _needs_check(signal: Any) -> tuple[float, float] | None:
     """Bounds (with cantools' tolerance of scale * 1e-6) if a decoded value can fall outside the DBC
     range; None when every raw value is inside it (so checking would only cost time)."""
     lo, hi = signal.minimum, signal.maximum
@@ -132,23 +163,23 @@ def _needs_check(signal) -> tuple[float, float] | None:
 # --------------------------------------------------------------------------------------------------------
 
 
-def _generate(message: Message, checked: frozenset[str]) -> tuple[list[str], str] | None:
-    """(struct formats, function source) or None when the fast path does not cover the layout."""
+def _generate(message: Message, checked: frozenset[str]) -> tuple[list[str], str, tuple[SignalLayout, ...]] | None:
+    """(struct formats, function source, layouts) or None when the fast path does not cover the layout."""
     if message.is_multiplexed() or message.is_container:
         return None
     layouts = []
     for signal in message.signals:
-        lay = _layout(signal)
+        lay = signal_layout(signal, checked=signal.name in checked)
         if lay is None:
             return None
         layouts.append(lay)
     # one struct per byte order in use; single bytes and bit-field bytes go with the first (primary) one
-    orders = [lay.order for lay in layouts if isinstance(lay, _Field) and lay.order]
+    orders = [lay.order for lay in layouts if lay.is_field and lay.order]
     primary = orders[0] if orders else "<"
     items: dict[str, dict[int, str]] = {primary: {}}  # prefix -> {first byte: struct code}
     sizes: dict[int, int] = {}
     for lay in layouts:
-        if isinstance(lay, _Field):
+        if lay.is_field:
             items.setdefault(lay.order or primary, {})[lay.byte] = lay.code
             sizes[lay.byte] = lay.size
         else:
@@ -174,25 +205,24 @@ def _generate(message: Message, checked: frozenset[str]) -> tuple[list[str], str
 
     body = list(unpack_lines)
     outs = []
-    for i, (signal, lay) in enumerate(zip(message.signals, layouts, strict=True)):
+    for i, lay in enumerate(layouts):
         raw = var_of[lay.byte]
-        if isinstance(lay, _Bits):
+        if not lay.is_field:
             mask = (1 << lay.length) - 1
             raw = f"({raw} >> {lay.shift}) & {mask}" if lay.shift else f"{raw} & {mask}"
             if lay.signed:
                 sign = 1 << (lay.length - 1)
                 raw = f"(({raw}) ^ {sign}) - {sign}"
-        conv = _scaling(signal)
-        expr = raw if isinstance(conv, IdentityConversion) else f"({raw}) * {conv.scale!r} + {conv.offset!r}"
+        expr = raw if lay.identity else f"({raw}) * {lay.scale!r} + {lay.offset!r}"
         body.append(f"    v{i} = {expr}")
-        if signal.name in checked and (bounds := _needs_check(signal)) is not None:
-            lo, hi = bounds
+        if lay.bounds is not None:
+            lo, hi = lay.bounds
             body.append(f"    if not ({lo!r} <= v{i} <= {hi!r}):")
             body.append(f"        raise _violation({i}, v{i})")
         outs.append(f"v{i}")
     ret = f"({', '.join(outs)}{',' if len(outs) == 1 else ''})"
     source = "def _decode(data):\n" + "\n".join(body + [f"    return {ret}"]) + "\n"
-    return formats, source
+    return formats, source, tuple(layouts)
 
 
 def compile_decoder(message: Message, *, checked: Iterable[str] = ()) -> Decoder:
@@ -208,11 +238,11 @@ def compile_decoder(message: Message, *, checked: Iterable[str] = ()) -> Decoder
 
     generated = _generate(message, checked)
     if generated is not None:
-        formats, source = generated
+        formats, source, layouts = generated
         namespace: dict = {f"_unpack{k}": struct.Struct(fmt).unpack for k, fmt in enumerate(formats)}
         namespace["_violation"] = violation
         exec(compile(source, f"<fastdecode {message.name}>", "exec"), namespace)  # noqa: S102
-        return Decoder(message.name, names, message.length, namespace["_decode"], True, source)
+        return Decoder(message.name, names, message.length, namespace["_decode"], True, source, layouts)
     return Decoder(message.name, names, message.length, _fallback(message, checked), False, None)
 
 
@@ -250,6 +280,17 @@ def _table(poly: int) -> tuple[int, ...]:
 
 
 _J1850 = _table(0x1D)
+#: The CRC-8/SAE-J1850 byte table (``state = TABLE[state ^ byte]``), e.g. for a batch CRC over many frames.
+CRC8_SAE_J1850_TABLE = _J1850
+
+
+def crc8_sae_j1850_state(prefix: bytes) -> int:
+    """The CRC register after ``prefix`` (from init 0xFF, before the final xor): the start value of
+    :func:`make_crc8_sae_j1850`'s CRC over the payload."""
+    state = 0xFF
+    for b in prefix:
+        state = _J1850[state ^ b]
+    return state
 
 
 def crc8_sae_j1850(data: bytes) -> int:

@@ -16,7 +16,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from amrbridge.can.protocol import ProtocolSpec, WheelLink
+from amrbridge.can.profiles import ProtocolSpec, WheelLink
 from amrbridge.errors import ConfigError
 from amrbridge.kinematics.model import DriveModel
 from amrbridge.kinematics.wheels import WheelType

@@ -1,0 +1,140 @@
+"""Compiled frames: one DBC message ready to encode and check, and the roles its signals play (package-internal
+records the compiler builds and the host and drive codecs use)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import bitstruct
+import can
+from cantools.database.errors import EncodeError
+
+from amrbridge.can.fastdecode import Decoder, RangeViolation
+from amrbridge.can.protocol.records import EXT_MASK, STD_MASK, CanId, CommandKind, CounterSpec, FeedbackKind, FrameError
+
+FLOAT32_MAX = 3.4028234663852886e38
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """One DBC message ready to encode / decode: defaults for every signal, counter, CRC, decoder."""
+
+    message: Any  # cantools Message
+    can_id: CanId
+    base: Mapping[str, float]
+    counter: str | None
+    counter_modulus: int | None
+    crc: Callable[[bytes], int] | None
+    crc_init: int | None
+    decoder: Decoder
+    float32: frozenset[str]
+
+    @property
+    def label(self) -> str:
+        return f"{self.can_id} {self.message.name}"
+
+    def error(self, reason: str, what: str, signal: str | None = None) -> FrameError:
+        return FrameError(reason, f"{self.label}: {what}", arbitration_id=self.can_id.arbitration_id,
+                          is_extended_id=self.can_id.is_extended_id, frame=self.message.name, signal=signal)
+
+    def check_payload(self, data: bytes) -> tuple:
+        """DLC, CRC and range checks, then the decoded physical values (firmware side, not hot)."""
+        if len(data) != self.message.length:
+            raise self.error(FrameError.BAD_DLC,
+                             f"expected {self.message.length} data bytes, got {len(data)}")
+        if self.crc is not None and (want := self.crc(data)) != data[-1]:
+            raise self.error(FrameError.CRC, f"CRC 0x{data[-1]:02X} != computed 0x{want:02X}")
+        try:
+            return self.decoder.unpack(data)
+        except RangeViolation as e:
+            raise self.error(FrameError.RANGE, str(e), e.name) from None
+
+    def encode(self, values: Mapping[str, float], counter: int, timestamp: float) -> can.Message:
+        for name, value in values.items():
+            if not math.isfinite(value):
+                raise self.error(FrameError.RANGE, f"signal '{name}' = {value!r} is not finite", name)
+            if name in self.float32 and abs(value) > FLOAT32_MAX:
+                raise self.error(FrameError.RANGE, f"signal '{name}' = {value!r} overflows float32", name)
+        signals = {**self.base, **values}
+        if self.counter is not None:
+            signals[self.counter] = counter % self.counter_modulus
+        try:
+            data = bytearray(self.message.encode(signals, scaling=True, strict=True))
+        except (EncodeError, ValueError, OverflowError, bitstruct.Error) as e:
+            raise self.error(FrameError.RANGE, str(e)) from None
+        if self.crc is not None:
+            data[-1] = self.crc(data)
+        return can.Message(timestamp=timestamp, arbitration_id=self.can_id.arbitration_id,
+                           is_extended_id=self.can_id.is_extended_id, data=data, is_rx=False)
+
+
+@dataclass(frozen=True, slots=True)
+class Role:
+    signal: str
+    factor: float  # SI value = physical DBC value * factor
+
+
+@dataclass(frozen=True, slots=True)
+class RxRoles:
+    """A received message: its frame, what it carries, the roles of its signals, its status flags."""
+
+    frame: Frame
+    kind: FeedbackKind
+    source: int
+    roles: Mapping[str, Role]
+    flags: tuple[tuple[str, int], ...]
+
+
+@dataclass(frozen=True, slots=True)
+class CommandPlan:
+    """A host → drive message as the drive decodes it."""
+
+    frame: Frame
+    kind: CommandKind
+    wheel: int | None
+    roles: Mapping[str, Role]
+    mode_steer: int | None
+    enable_off: int | None
+
+
+@dataclass(frozen=True, slots=True)
+class WheelPlan:
+    """Everything the codecs need to speak for one wheel."""
+
+    setpoint: Frame
+    velocity: Role
+    mode: str | None
+    mode_velocity: int | None
+    mode_steer: int | None
+    steer_frame: Frame | None
+    steer: Role | None
+    enable: Frame | None
+    enable_state: str | None
+    enable_on: int | None
+    enable_off: int | None
+    rx: tuple[RxRoles, ...]
+    counter: CounterSpec | None
+
+
+def can_filters(ids: tuple[CanId, ...]) -> list[dict[str, Any]]:
+    """python-can / SocketCAN kernel filters for exactly ``ids`` (exact id, exact frame format)."""
+    return [{"can_id": c.arbitration_id, "can_mask": EXT_MASK if c.is_extended_id else STD_MASK,
+             "extended": c.is_extended_id} for c in ids]
+
+
+def flag_values(rx: RxRoles, status: int) -> dict[str, float]:
+    return {signal: 1 if status & bit else 0 for signal, bit in rx.flags}
+
+
+def state_value(frame: Frame, signal: str, state: int | str) -> int:
+    """A state given as a number or a VAL_ name."""
+    if isinstance(state, str):
+        choices = frame.message.get_signal_by_name(signal).choices or {}
+        for number, name in choices.items():
+            if str(name) == state:
+                return number
+        raise frame.error(FrameError.RANGE, f"{state!r} is not a value of signal '{signal}'", signal)
+    return state
