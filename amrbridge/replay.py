@@ -1,9 +1,9 @@
 """Odometry from recorded CAN frames: the pure, reusable part of ``amrbridge replay``.
 
 :func:`replay` feeds an iterable of :class:`can.Message` (typically a ``can.LogReader`` over a candump
-``.log``, ``.asc`` or ``.blf`` file) through the compiled :class:`~amrbridge.can.protocol.Protocol` and the
-:class:`~amrbridge.estimator.Estimator`, exactly as the bridge does live, and returns the final pose, the
-trajectory (one row per odometry step) and frame counts. Time is the frames' timestamps; no I/O, no clock.
+``.log``, ``.asc`` or ``.blf`` file) through the bridge's own :class:`~amrbridge.feedback.FeedbackPipeline`
+— the same plan, checks and step rule as live — and returns the final pose, the trajectory (one row per
+odometry step) and frame counts. Time is the frames' timestamps (also as the receive time); no I/O, no clock.
 
 Cost per frame is kept to what decoding needs: the id is looked up in a frozenset before anything else
 (frames the protocol does not consume cost one set lookup), no per-frame Python object is kept, and the
@@ -16,15 +16,19 @@ import math
 from array import array
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import can
 import numpy as np
 
-from amrbridge.can.protocol import EXT_FLAG, FeedbackKind, FrameError, Protocol
-from amrbridge.estimator import Estimator, ImplausibleFeedback
+from amrbridge.can.protocol.records import EXT_FLAG, FrameError
+from amrbridge.feedback import FeedbackPipeline, ImplausibleFeedback
 from amrbridge.kinematics.model import DriveModel
 from amrbridge.odometry import Integration, Pose2D
+
+if TYPE_CHECKING:
+    import can
+
+    from amrbridge.can.protocol.compiled import Protocol
 
 __all__ = ["COLUMNS", "PROGRESS_EVERY", "ReplayResult", "replay"]
 
@@ -85,33 +89,27 @@ class ReplayResult:
 def replay(frames: Iterable[can.Message], protocol: Protocol, model: DriveModel,
            integration: Integration = Integration.EXACT,
            progress: Callable[[int], None] | None = None, *, max_speed: float = math.inf) -> ReplayResult:
-    """Run recorded frames through decode → :class:`Estimator` → integration, in log order.
+    """Run recorded frames through the bridge's feedback pipeline, in log order.
 
-    Frames are checked as the bridge checks them: DLC, CRC, ranges, rolling counters (a frame whose counter
+    Frames are checked as the bridge checks them (they go through the same
+    :class:`~amrbridge.feedback.FeedbackPipeline`): DLC, CRC, ranges, rolling counters (a frame whose counter
     did not advance by one counts as ``bad["counter"]`` and is not used; a position counter loses no travel by
     it), and feedback faster than ``max_speed`` [rad/s] (the config's ``control.max_feedback_speed``) counts
-    as ``bad["implausible"]``, the wheel re-baselined. Encoder frames feed :meth:`Estimator.on_encoder` (tick
-    counters unwrapped across wrap-around), steering frames :meth:`Estimator.on_steering`; heartbeats are
-    decoded (so a corrupted one counts as bad) but do not move the pose. A wheel whose mapping has a position
-    signal is tracked by position only: its velocity-only frames (VESC ``STATUS`` next to ``STATUS_5``) are
-    decoded and counted as used but not fed to the estimator, which would otherwise add the same travel twice
-    (it integrates velocity-only frames).
+    as ``bad["implausible"]``, the wheel re-baselined. Every consumed frame that passes counts as ``used``
+    (heartbeats and VESC ``STATUS`` speed frames too); the rule that turns wheel samples into steps is the
+    estimator's (:mod:`amrbridge.feedback.estimator`).
 
     ``progress(frames_read)`` is called every :data:`PROGRESS_EVERY` frames and once at the end.
 
     Raises:
+        ValueError: the protocol and the drive model disagree on the wheel count.
         whatever iterating ``frames`` raises (e.g. a log reader on a malformed file); decode failures are
         counted in ``bad``, never raised.
     """
-    if len(protocol.wheels) != model.n_wheels:
-        raise ValueError(f"protocol has {len(protocol.wheels)} wheels, the drive model {model.n_wheels}")
-    est = Estimator(model, integration, max_speed=max_speed)
-    on_encoder, on_steering = est.on_encoder, est.on_steering
-    decode = protocol.decode
-    check = protocol.new_counter_checker().check  # as the bridge: a rolling-counter gap or repeat is bad
-    rx_keys = frozenset(c.key for c in protocol.rx_ids)
-    position_tracked = tuple("position" in w.messages for w in protocol.wheels)
-    encoder, steering = FeedbackKind.ENCODER, FeedbackKind.STEERING
+    pipe = FeedbackPipeline(protocol, model, integration=integration, max_speed=max_speed)
+    on_frame = pipe.on_frame
+    rx_keys = frozenset(pipe.plan.by_key)
+    refused = (FrameError, ImplausibleFeedback)
     ext = EXT_FLAG
     mask = PROGRESS_EVERY - 1
 
@@ -126,42 +124,30 @@ def replay(frames: Iterable[can.Message], protocol: Protocol, model: DriveModel,
             first_stamp = msg.timestamp
         if progress is not None and not n & mask:
             progress(n)
-        aid = msg.arbitration_id
-        is_ext = msg.is_extended_id
-        if (aid | ext if is_ext else aid) not in rx_keys or msg.is_error_frame or msg.is_remote_frame:
+        key = msg.arbitration_id | ext if msg.is_extended_id else msg.arbitration_id
+        if key not in rx_keys or msg.is_error_frame or msg.is_remote_frame:
             ignored += 1
             continue
+        stamp = msg.timestamp
         try:
-            fb = check(decode(aid, is_ext, msg.data, msg.timestamp))
-        except FrameError as e:
+            step = on_frame(key, msg.data, stamp, stamp)
+        except refused as e:
             bad[e.reason] = bad.get(e.reason, 0) + 1
             continue
-        kind = fb.kind
-        if kind is encoder and not (fb.position_rad is None and position_tracked[fb.wheel]):
-            try:
-                step = on_encoder(fb.wheel, fb.timestamp, raw_count=fb.raw_count, counter_spec=fb.counter_spec,
-                                  position=fb.position_rad, velocity=fb.velocity_rad_s, status=fb.status)
-            except ImplausibleFeedback as e:
-                bad[e.reason] = bad.get(e.reason, 0) + 1
-                continue
-            used += 1
-            if step is not None:
-                pose, tw = step.pose, step.twist
-                at(step.stamp)
-                ax(pose.x)
-                ay(pose.y)
-                ath(pose.theta)
-                avx(tw.vx)
-                avy(tw.vy)
-                awz(tw.wz)
-        else:
-            used += 1
-            if kind is steering:
-                on_steering(fb.wheel, fb.timestamp, fb.steering_rad)
+        used += 1
+        if step is not None:
+            pose, tw = step.pose, step.twist
+            at(step.stamp)
+            ax(pose.x)
+            ay(pose.y)
+            ath(pose.theta)
+            avx(tw.vx)
+            avy(tw.vy)
+            awz(tw.wz)
     if msg is not None:
         last_stamp = msg.timestamp
     if progress is not None:
         progress(n)
     arrays = [np.frombuffer(c, dtype=np.float64) if len(c) else np.empty(0) for c in cols]
-    return ReplayResult(est.pose, *arrays, frames=n, used=used, ignored=ignored, bad=bad,
+    return ReplayResult(pipe.estimator.pose, *arrays, frames=n, used=used, ignored=ignored, bad=bad,
                         first_stamp=first_stamp, last_stamp=last_stamp)

@@ -35,6 +35,14 @@ OUT = ROOT / "out"
 CACHE = OUT / "bench-cache"
 CONFIGS = ROOT / "config"
 PEER = Path(__file__).with_name("peer.py")
+#: A benchmark worker measuring another source tree (see :func:`source_tree`) finds it here.
+TREE_ENV = "AMRBRIDGE_BENCH_TREE"
+if os.environ.get(TREE_ENV):  # this process measures that tree's amrbridge, with its own configs and DBCs
+    sys.path.insert(0, os.environ[TREE_ENV])
+    CONFIGS = Path(os.environ[TREE_ENV]) / "config"
+#: The commit the no-regression figures are measured against, side by side (issue 9: before the single
+#: feedback pipeline).
+BASELINE = "bd82035"
 
 # ---------------------------------------------------------------------------------------------- machine
 
@@ -194,6 +202,46 @@ def base_parser(description: str, blas_threads: int = 0) -> argparse.ArgumentPar
     p.add_argument("--blas-threads", type=int, default=blas_threads,
                    help=f"OPENBLAS/OMP/MKL_NUM_THREADS unless set (0 = numpy's default; default {blas_threads})")
     return p
+
+
+# ---------------------------------------------------------------------------------------------- old vs new
+
+
+def source_tree(commit: str = BASELINE) -> Path:
+    """``amrbridge/``, ``dbc/`` and ``config/`` of ``commit``, extracted once with ``git archive`` into
+    out/bench-cache/tree-<commit>/: what a side-by-side figure measures against."""
+    import subprocess
+    import tarfile
+    import tempfile
+
+    dest = CACHE / f"tree-{commit}"
+    if (dest / "amrbridge" / "__init__.py").is_file():
+        return dest
+    CACHE.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=CACHE) as tmp:
+        archive = Path(tmp) / "tree.tar"
+        subprocess.run(["git", "archive", "--format=tar", "-o", str(archive), commit, "amrbridge", "dbc", "config"],
+                       cwd=ROOT, check=True, timeout=60)
+        with tarfile.open(archive) as tar:
+            tar.extractall(Path(tmp) / "tree", filter="data")
+        (Path(tmp) / "tree").rename(dest)
+    return dest
+
+
+def run_worker(script: Path, tree: Path | None, *args: str, timeout: float = 600.0) -> list[dict[str, Any]]:
+    """Run benchmark ``script`` with ``args`` in a new process that imports amrbridge from ``tree`` (None: this
+    work tree); the JSON lines it printed. Old and new code cannot share one process (one ``amrbridge``)."""
+    import subprocess
+
+    env = {**os.environ, "PYTHONHASHSEED": "0"}
+    env.pop(TREE_ENV, None)
+    if tree is not None:
+        env[TREE_ENV] = str(tree)
+    proc = subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, env=env,
+                          timeout=timeout)
+    if proc.returncode:
+        raise RuntimeError(f"{script.name} {' '.join(args)} in {tree or ROOT} failed:\n{proc.stderr[-3000:]}")
+    return [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
 
 
 # ---------------------------------------------------------------------------------------------- CPU, memory

@@ -20,6 +20,7 @@ cProfile of ``_on_frames`` (top functions by own time, µs per frame; cProfile i
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import contextlib
 import cProfile
@@ -220,8 +221,7 @@ class Bench:
 
     def _reset(self) -> None:
         b = self.bridge
-        b._checker.reset()
-        b.estimator.rebaseline()
+        b.feedback.rebaseline()
         self.naive.reset()
 
     async def _one(self, variant: str, mode: str) -> dict[str, float]:
@@ -414,7 +414,8 @@ def step_costs(bridge, est, steps, m: int, integration) -> dict[str, float]:
 async def breakdown(cfg_name: str, args, rep: Reporter) -> None:
     """Each stage of the per-frame path alone, on a live bridge (real Zenoh session and publishers)."""
     from amrbridge import Bridge
-    from amrbridge.estimator import Estimator
+    from amrbridge.can.protocol import EXT_FLAG
+    from amrbridge.feedback import FeedbackPipeline
 
     cfg = common.bench_config(cfg_name)
     src = FeedbackSource(cfg, rate=1000.0)
@@ -439,22 +440,23 @@ async def breakdown(cfg_name: str, args, rep: Reporter) -> None:
             for fb in fbs:
                 chk.check(fb)
             r["counter_check"] = (time.perf_counter() - t) / n * 1e6
-            est = Estimator(model, cfg.drive.odometry.integration)
-            on_enc = est.on_encoder
+            pipe = FeedbackPipeline(proto, model, integration=cfg.drive.odometry.integration,
+                                    max_speed=cfg.control.max_feedback_speed)
+            est, on_frame = pipe.estimator, pipe.on_frame
+            keyed = [(m.arbitration_id | EXT_FLAG if m.is_extended_id else m.arbitration_id, m.data, m.timestamp)
+                     for m in frames]
             steps = []
             t = time.perf_counter()
-            for fb in fbs:
-                s = on_enc(fb.wheel, fb.timestamp, raw_count=fb.raw_count, counter_spec=fb.counter_spec,
-                           position=fb.position_rad, velocity=fb.velocity_rad_s, status=fb.status)
+            for key, data, stamp in keyed:
+                s = on_frame(key, data, stamp, stamp)
                 if s is not None:
                     steps.append(s)
-            r["estimator_total"] = (time.perf_counter() - t) / n * 1e6
+            r["pipeline_total"] = (time.perf_counter() - t) / n * 1e6
             per_step = step_costs(bridge, est, steps, max(200, len(steps) // 4), cfg.drive.odometry.integration)
             for key, us in per_step.items():
                 r[f"step.{key}"] = us
             # the whole bridge path on the same frames (the loop thread's time)
-            bridge._checker.reset()
-            bridge.estimator.rebaseline()
+            bridge.feedback.rebaseline()
             t = time.perf_counter()
             for bt in common.batches(frames, args.batch):
                 bridge._on_frames(bt)
@@ -463,8 +465,7 @@ async def breakdown(cfg_name: str, args, rep: Reporter) -> None:
                 results.setdefault(key, []).append(v)
             await asyncio.sleep(0.05)
         # cProfile of _on_frames
-        bridge._checker.reset()
-        bridge.estimator.rebaseline()
+        bridge.feedback.rebaseline()
         prof = cProfile.Profile()
         prof.enable()
         for bt in common.batches(frames, args.batch):
@@ -489,10 +490,11 @@ async def breakdown(cfg_name: str, args, rep: Reporter) -> None:
                    cum_us_per_frame=round(ct / n * 1e6, 3), note="own time under cProfile")
 
 
-def core(names: list[str], args, rep: Reporter) -> None:
-    """The bridge's per-frame core alone: ``Bridge._on_frames`` on prebuilt batches of a Bridge that is never
-    entered (no bus, no Zenoh: nothing publishes). ``fused`` is the default path, ``generic`` the same bridge
-    with the fused encoder handlers switched off (the reference path), measured alternately in one process."""
+def core_measure(names: list[str], args) -> None:
+    """Worker: the bridge's per-frame core alone — ``Bridge._on_frames`` on prebuilt batches of a Bridge that is
+    never entered (no bus, no Zenoh: nothing publishes), thread CPU per frame — for each config, ``--core-reps``
+    passes after one warm-up pass; one JSON line per config. Runs against whichever amrbridge this process
+    imports (see common.run_worker), so the same code measures the baseline and this tree."""
     import gc
 
     from amrbridge import Bridge
@@ -502,24 +504,49 @@ def core(names: list[str], args, rep: Reporter) -> None:
         frames = common.flatten(FeedbackSource(cfg, rate=1000.0).sets(args.core_sets))
         batches = common.batches(frames, args.batch)
         bridge = Bridge(cfg)
-        fused = bridge._fused
-        runs: dict[str, list[float]] = {"fused": [], "generic": []}
-        for _ in range(args.runs):
-            for variant in runs:
-                bridge._fused = fused if variant == "fused" else {}
-                bridge._checker.reset()
-                bridge.estimator.rebaseline()
-                gc.collect()
-                t = time.thread_time()
-                for b in batches:
-                    bridge._on_frames(b)
-                runs[variant].append((time.thread_time() - t) / len(frames) * 1e6)
-        assert not bridge.counters.bad_frames, bridge.counters.bad_frames
-        for variant, vals in runs.items():
-            rep.figure(f"core.{name}.{variant}.cpu_per_frame", vals, "us", config=name, frames=len(frames),
-                       note="Bridge._on_frames, prebuilt batches, no publishing (thread CPU)")
-        rep.figure(f"core.{name}.ratio.generic_over_fused",
-                   [g / f for g, f in zip(runs["generic"], runs["fused"], strict=True)], "x", config=name)
+        us = []
+        for r in range(args.core_reps + 1):
+            bridge.feedback.rebaseline()
+            gc.collect()
+            t = time.thread_time()
+            for b in batches:
+                bridge._on_frames(b)
+            if r:
+                us.append((time.thread_time() - t) / len(frames) * 1e6)
+        bad = dict(bridge.counters.bad_frames)
+        print(json.dumps({"config": name, "us": us, "frames": len(frames), "poses": bridge.counters.poses,
+                          "bad": bad}), flush=True)
+
+
+def core(names: list[str], args, rep: Reporter) -> None:
+    """Old vs new side by side: the per-frame core (:func:`core_measure`) of the baseline commit
+    (common.BASELINE, extracted with ``git archive``) and of this tree, each in its own process, alternating
+    old/new and new/old for ``--runs`` rounds in this one invocation; per round the median of the worker's
+    passes. ``core.<config>.{old,new}.cpu_per_frame`` and ``core.<config>.ratio.new_over_old``."""
+    import statistics
+    from pathlib import Path
+
+    tree = common.source_tree(common.BASELINE)
+    script = Path(__file__).resolve()
+    worker = ["--core-worker", "--core", ",".join(names), "--core-sets", str(args.core_sets),
+              "--batch", str(args.batch), "--core-reps", str(args.core_reps)]
+    runs: dict[str, dict[str, list[float]]] = {n: {"old": [], "new": []} for n in names}
+    steps: dict[str, dict[str, int]] = {n: {} for n in names}
+    for r in range(args.runs):
+        for variant in (("old", "new") if r % 2 == 0 else ("new", "old")):
+            for row in common.run_worker(script, tree if variant == "old" else None, *worker):
+                if row["bad"]:
+                    raise RuntimeError(f"{variant} {row['config']}: bad frames {row['bad']}")
+                runs[row["config"]][variant].append(statistics.median(row["us"]))
+                steps[row["config"]][variant] = row["poses"]
+    for name in names:
+        old, new = runs[name]["old"], runs[name]["new"]
+        extra = {"config": name, "frames": 4 * args.core_sets, "baseline": common.BASELINE,
+                 "note": "Bridge._on_frames, prebuilt batches, no publishing (thread CPU)"}
+        rep.figure(f"core.{name}.old.cpu_per_frame", old, "us", **extra, poses=steps[name].get("old"))
+        rep.figure(f"core.{name}.new.cpu_per_frame", new, "us", **extra, poses=steps[name].get("new"))
+        rep.figure(f"core.{name}.ratio.new_over_old", [n / o for n, o in zip(new, old, strict=True)], "x",
+                   config=name, baseline=common.BASELINE, note="same round, < 1.1 is the no-regression bound")
 
 
 async def amain(args) -> None:
@@ -544,11 +571,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--core", default="mecanum,vesc_differential,skid_steer,differential",
                    help="configs for the per-frame core figure (no publishing); empty = skip")
     p.add_argument("--core-sets", type=int, default=None)
+    p.add_argument("--core-reps", type=int, default=None, help="passes per worker process (median)")
+    p.add_argument("--core-worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--profile-top", type=int, default=12)
     args = p.parse_args(argv)
     common.limit_blas_threads(args.blas_threads or None)
     args.configs = [c for c in args.configs.split(",") if c]
     args.core = [c for c in args.core.split(",") if c]
+    if args.core_worker:
+        core_measure(args.core, args)
+        return 0
     if args.quick:
         args.configs = args.configs[:1]
         args.runs = args.runs or 1
@@ -557,12 +589,14 @@ def main(argv: list[str] | None = None) -> int:
         args.breakdown_sets = 100 if args.breakdown_sets is None else args.breakdown_sets
         args.core = args.core[:1]
         args.core_sets = args.core_sets or 100
+        args.core_reps = args.core_reps or 1
         args.profile_top = 5
     args.runs = args.runs or 5
     args.sets = args.sets or 8000
     args.paced_seconds = args.paced_seconds or 1.5
     args.breakdown_sets = 5000 if args.breakdown_sets is None else args.breakdown_sets
     args.core_sets = args.core_sets or 5000
+    args.core_reps = args.core_reps or 3
     logging.basicConfig(level=logging.CRITICAL)
     asyncio.run(amain(args))
     return 0

@@ -1,6 +1,6 @@
-"""``amrbridge.replay_fast``: the vectorised replay equals ``replay(can.LogReader(path))`` on logs synthesised
-with the firmware-side encoders, and steps aside (None) whenever it could not; ``amrbridge replay`` prints the
-same either way."""
+"""``amrbridge.replay_fast`` (the candump reader + the batch executor of the feedback plan): the vectorised
+replay equals ``replay(can.LogReader(path))`` on logs synthesised with the firmware-side encoders, and steps
+aside (None) whenever it could not; ``amrbridge replay`` prints the same either way."""
 
 from __future__ import annotations
 
@@ -15,13 +15,14 @@ import can
 import numpy as np
 import pytest
 
-import amrbridge.replay_fast as replay_fast_module
+from amrbridge.can import candump
 from amrbridge.can.fastdecode import crc8_sae_j1850
-from amrbridge.can.protocol import compile_protocol
+from amrbridge.can.protocol import EXT_FLAG, compile_protocol
 from amrbridge.cli import main
 from amrbridge.config import load_config
+from amrbridge.feedback import batch, compile_plan
 from amrbridge.replay import replay
-from amrbridge.replay_fast import _decode, _sources, _values, parse, replay_fast
+from amrbridge.replay_fast import replay_fast
 
 CFG = Path(__file__).resolve().parents[1] / "config"
 START = 1_700_000_000.0
@@ -176,7 +177,7 @@ def test_a_log_too_big_to_hold_goes_frame_by_frame(tmp_path, logs, monkeypatch):
     gz = write_log(tmp_path / "drive.log.gz", msgs, writer="candump")
     assert fast(path, cfg, p) is not None and fast(gz, cfg, p) is not None
     assert path.stat().st_size > 10_000 and len(gzip.decompress(gz.read_bytes())) > 10_000
-    monkeypatch.setattr(replay_fast_module, "MAX_BYTES", 10_000)
+    monkeypatch.setattr(candump, "MAX_BYTES", 10_000)
     for log in (path, gz):
         reasons: list[str] = []
         assert fast(log, cfg, p, reasons) is None
@@ -214,18 +215,17 @@ def test_steps_need_every_wheel(tmp_path):
 @pytest.mark.parametrize("name", list(DRIVES))
 def test_batch_decode_equals_cantools(logs, name):
     cfg, p, msgs, path = logs[name]
-    frames = parse(path.read_bytes())
-    sources = _sources(p, cfg.drive.model)
+    frames = candump.parse(path.read_bytes())
+    key = frames.arbitration_id | np.where(frames.extended, EXT_FLAG, 0)
     checked = 0
-    for src in sources:
-        message = p.database.get_message_by_name(src.name)
-        idx = np.flatnonzero(frames.key == src.key)
-        rows = frames.data[idx]
-        for signal in message.signals:
-            values = _values(rows, signal, src)
-            for i in range(0, len(idx), 5):
-                want = message.decode(bytes(rows[i, :message.length]), decode_choices=False)[signal.name]
-                assert values[i] == want, (src.name, signal.name, i)
+    for e in compile_plan(p, cfg.drive.model).entries:
+        message = p.database.get_message_by_name(e.name)
+        rows = frames.data[key == e.key]
+        for i, signal in enumerate(message.signals):
+            values = batch.signal_values(e, rows, i)
+            for r in range(0, len(rows), 5):
+                want = message.decode(bytes(rows[r, :message.length]), decode_choices=False)[signal.name]
+                assert values[r] == want, (e.name, signal.name, r)
                 checked += 1
     assert checked > 500
 
@@ -247,12 +247,12 @@ def test_parser_equals_python_can(tmp_path):
             lines.append("")  # python-can skips empty lines
     path = tmp_path / "mixed.log"
     path.write_text("\n".join(lines))  # no final newline either
-    frames = parse(path.read_bytes())
+    frames = candump.parse(path.read_bytes())
     msgs = list(can.LogReader(path))
     assert len(frames.stamp) == len(msgs) == 3000
     for i, m in enumerate(msgs):
         assert frames.stamp[i] == m.timestamp
-        assert frames.key[i] == m.arbitration_id | (0x80000000 if m.is_extended_id else 0)
+        assert (frames.arbitration_id[i], frames.extended[i]) == (m.arbitration_id, m.is_extended_id)
         assert frames.data[i, :frames.dlc[i]].tobytes() == bytes(m.data) and frames.dlc[i] == m.dlc
 
 
@@ -312,8 +312,8 @@ def _renumber(p, msgs: list[can.Message], can_id: int) -> list[can.Message]:
     ("bad_dlc", "bad_dlc", {"bad_dlc": 1, "counter": 1}),
     ("range", "range", {"range": 1, "counter": 1}),
     ("range_first", "range", {"range": 1}),
-    ("irregular", "twice within a set", {}),
-    ("same_stamp", "MIN_STEP", {}),
+    ("irregular", "stamps do not increase", {}),
+    ("same_stamp", "stamps do not increase", {}),
 ])
 def test_what_replay_would_flag_falls_back(tmp_path, capsys, logs, kind, reason, bad):
     cfg, p, msgs, _ = logs["differential"]
@@ -323,6 +323,22 @@ def test_what_replay_would_flag_falls_back(tmp_path, capsys, logs, kind, reason,
     assert len(reasons) == 1 and reason in reasons[0], reasons
     assert exact(path, cfg, p).bad == bad
     assert_cli_same(capsys, CFG / "differential.yaml", path, fast_path=False)
+
+
+def test_a_lost_frame_falls_back(tmp_path, capsys, logs):
+    # ODrive frames carry no rolling counter: a lost encoder frame only shows in the sets (the per-frame rule
+    # pairs the samples by time again at the next set; the batch leaves that to it)
+    cfg, p, msgs, _ = logs["mecanum"]
+    enc = p.database.get_message_by_name(p.wheels[0].messages["feedback"]).frame_id
+    j = next(j for j, m in enumerate(msgs) if m.arbitration_id == enc and m.timestamp > START + 1)
+    path = write_log(tmp_path / "lost.log", msgs[:j] + msgs[j + 1:])
+    reasons: list[str] = []
+    assert fast(path, cfg, p, reasons) is None
+    assert len(reasons) == 1 and ("one sample of every wheel" in reasons[0] or "carried" in reasons[0]), reasons
+    lossy, clean = exact(path, cfg, p), replay(msgs, p, cfg.drive.model, cfg.drive.odometry.integration)
+    assert lossy.bad == {} and lossy.steps >= clean.steps - 1
+    assert math.hypot(lossy.pose.x - clean.pose.x, lossy.pose.y - clean.pose.y) < 1e-5
+    assert_cli_same(capsys, CFG / "mecanum.yaml", path, fast_path=False)
 
 
 @pytest.mark.parametrize("line, reason", [
@@ -362,25 +378,12 @@ def test_steered_drive_and_other_formats_fall_back(tmp_path, capsys):
     assert fast(asc, cfg, p, reasons) is None and ".asc" in reasons[0]
 
 
-def test_sources_refuse_what_they_cannot_reproduce():
+def test_plans_it_does_not_run_are_refused_before_reading():
     cfg, p = drive("steered")
-    with pytest.raises(Exception, match="steered"):
-        _sources(p, cfg.drive.model)
+    with pytest.raises(batch.NotApplicable, match="steered"):
+        batch.check_plan(compile_plan(p, cfg.drive.model))
     cfg, p = drive("differential")
-    sources = _sources(p, cfg.drive.model)
-    assert [s.name for s in sources if s.position is not None] == ["ENC_FB_1", "ENC_FB_2"]
-    assert all(s.crc_init is not None and s.counter is not None for s in sources)
-
-
-def test_decode_counts_used_and_feeds(logs):
-    cfg, p, msgs, path = logs["vesc_differential"]
-    frames = parse(path.read_bytes())
-    used, feeds = _decode(frames, p, _sources(p, cfg.drive.model))
-    # STATUS (speed) and STATUS_5 (tachometer) are both used; only STATUS_5 moves a wheel
-    status5 = {p.database.get_message_by_name(f"STATUS_5_{n}").frame_id | 0x80000000 for n in (23, 24)}
-    assert used == sum(1 for m in msgs if m.is_extended_id and m.arbitration_id in (0x917, 0x918, 0x1B17, 0x1B18))
-    assert [set(frames.key[f.frames].tolist()) <= status5 for f in feeds] == [True, True]
-    assert [len(f.delta) for f in feeds] == [len(f.frames) - 1 for f in feeds] == [299, 299]
+    batch.check_plan(compile_plan(p, cfg.drive.model))  # runs
 
 
 # ---------------------------------------------------------------------------------------------- CLI

@@ -30,6 +30,7 @@ FLOAT_MAX = sys.float_info.max
 __all__ = [
     "CRC8_SAE_J1850_TABLE",
     "Decoder",
+    "Guard",
     "RangeViolation",
     "SignalLayout",
     "compile_decoder",
@@ -90,6 +91,20 @@ class Decoder:
     fast: bool
     source: str | None
     layouts: tuple[SignalLayout, ...] | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Guard:
+    """Checks compiled into the front of a decoder, so a frame is checked and decoded in one call.
+
+    ``length_error(got)`` is raised when the payload is not exactly the message's length; ``crc`` (None: no
+    CRC) is checked against the last byte, ``crc_error(data, computed)`` raised on a mismatch; a checked
+    signal out of its range raises ``range_error(RangeViolation)`` instead of the RangeViolation itself."""
+
+    length_error: Callable[[int], Exception]
+    crc: Callable[[bytes], int] | None
+    crc_error: Callable[[bytes, int], Exception]
+    range_error: Callable[[RangeViolation], Exception]
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -225,25 +240,58 @@ def _generate(message: Message, checked: frozenset[str]) -> tuple[list[str], str
     return formats, source, tuple(layouts)
 
 
-def compile_decoder(message: Message, *, checked: Iterable[str] = ()) -> Decoder:
+def compile_decoder(message: Message, *, checked: Iterable[str] = (), guard: Guard | None = None) -> Decoder:
     """Build the decoder of ``message``. Signals named in ``checked`` raise :class:`RangeViolation` when
-    they decode outside their DBC range, or (floats) to NaN/inf."""
+    they decode outside their DBC range, or (floats) to NaN/inf. With a ``guard`` the decoder also checks
+    the payload length and CRC first, and raises the guard's errors (see :class:`Guard`)."""
     checked = frozenset(checked)
     names = tuple(s.name for s in message.signals)
     signals = message.signals
 
-    def violation(index: int, value: float) -> RangeViolation:
+    def violation(index: int, value: float) -> Exception:
         s = signals[index]
-        return RangeViolation(s.name, value, s.minimum, s.maximum)
+        exc = RangeViolation(s.name, value, s.minimum, s.maximum)
+        return exc if guard is None else guard.range_error(exc)
 
     generated = _generate(message, checked)
     if generated is not None:
         formats, source, layouts = generated
         namespace: dict = {f"_unpack{k}": struct.Struct(fmt).unpack for k, fmt in enumerate(formats)}
         namespace["_violation"] = violation
+        if guard is not None:
+            source = _guarded(source, message.length, guard, namespace)
         exec(compile(source, f"<fastdecode {message.name}>", "exec"), namespace)  # noqa: S102
         return Decoder(message.name, names, message.length, namespace["_decode"], True, source, layouts)
-    return Decoder(message.name, names, message.length, _fallback(message, checked), False, None)
+    unpack = _fallback(message, checked)
+    return Decoder(message.name, names, message.length, unpack if guard is None else _guard_fallback(unpack,
+                   message.length, guard), False, None)
+
+
+def _guarded(source: str, length: int, guard: Guard, namespace: dict) -> str:
+    """The generated decoder with the guard's length and CRC checks in front."""
+    namespace["_length_error"], namespace["_crc_error"] = guard.length_error, guard.crc_error
+    lines = [f"    if len(data) != {length}:", "        raise _length_error(len(data))"]
+    if guard.crc is not None:
+        namespace["_crc"] = guard.crc
+        lines += ["    c = _crc(data)", f"    if c != data[{length - 1}]:", "        raise _crc_error(data, c)"]
+    head, body = source.split("\n", 1)
+    return head + "\n" + "\n".join(lines) + "\n" + body
+
+
+def _guard_fallback(unpack: Callable[[bytes], tuple], length: int, guard: Guard) -> Callable[[bytes], tuple]:
+    crc, length_error, crc_error, range_error = guard.crc, guard.length_error, guard.crc_error, guard.range_error
+
+    def checked(data: bytes) -> tuple:
+        if len(data) != length:
+            raise length_error(len(data))
+        if crc is not None and (c := crc(data)) != data[length - 1]:
+            raise crc_error(data, c)
+        try:
+            return unpack(data)
+        except RangeViolation as exc:
+            raise range_error(exc) from None
+
+    return checked
 
 
 def _fallback(message: Message, checked: frozenset[str]) -> Callable[[bytes], tuple]:

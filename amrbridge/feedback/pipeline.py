@@ -1,5 +1,6 @@
-"""The one feedback pipeline: a received frame → decode and check → the estimator's wheel state → maybe an
-odometry step. The live bridge, ``replay`` and every tool feed frames through :meth:`FeedbackPipeline.on_frame`.
+"""The one feedback pipeline: a received frame → its plan entry's handler (decode, checks, the estimator's
+wheel state) → maybe an odometry step. The live bridge, ``replay`` and every tool feed frames through
+:meth:`FeedbackPipeline.on_frame`.
 
 Pure: time is an argument (``stamp`` the frame's timestamp for integration, ``now`` the monotonic receive
 time for the feedback and heartbeat timeouts).
@@ -8,54 +9,56 @@ time for the feedback and heartbeat timeouts).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from amrbridge.can.protocol import EXT_FLAG, FeedbackKind, Protocol
-from amrbridge.estimator import Estimator, OdometryStep
-from amrbridge.ingest import encoder_handlers
+from amrbridge.can.protocol.records import FeedbackKind, FrameError
+from amrbridge.feedback.estimator import Estimator, FrameHandler, OdometryStep
+from amrbridge.feedback.plan import RxPlan, compile_plan
 from amrbridge.kinematics.model import DriveModel
 from amrbridge.odometry import Integration
+
+if TYPE_CHECKING:
+    from amrbridge.can.protocol.compiled import Protocol
+
+__all__ = ["FeedbackPipeline"]
 
 
 class FeedbackPipeline:
     """Frames in, odometry steps out. ``on_frame`` raises :class:`~amrbridge.can.protocol.FrameError` or
-    :class:`~amrbridge.estimator.ImplausibleFeedback` (both carry ``reason``) for a frame it refuses; the
-    refused frame changes nothing but the wheel's baseline (documented on the estimator)."""
+    :class:`~amrbridge.feedback.ImplausibleFeedback` (both carry ``reason``) for a frame it refuses; the
+    refused frame changes nothing but the wheel's baseline (documented on the estimator).
+
+    ``plan`` is the compiled :class:`~amrbridge.feedback.plan.FeedbackPlan`, ``estimator`` owns the wheel
+    states and the pose, ``checker`` the rolling counters; ``last_rx[wheel]`` / ``last_hb[wheel]`` are the
+    ``now`` of the wheel's latest accepted encoder frame / drive heartbeat; ``heartbeat_expected[wheel]``:
+    the profile sends drive heartbeats for it."""
 
     def __init__(self, protocol: Protocol, model: DriveModel, *, integration: Integration = Integration.EXACT,
                  max_speed: float = math.inf) -> None:
         self.protocol = protocol
         self.model = model
+        self.plan = compile_plan(protocol, model, max_speed=max_speed)
         self.estimator = Estimator(model, integration, max_speed=max_speed)
         self.checker = protocol.new_counter_checker()
         n = model.n_wheels
         self.last_rx = np.full(n, -math.inf)  # monotonic receive time of each wheel's encoder frame
         self.last_hb = np.full(n, -math.inf)  # ... and of its drive heartbeat
-        self.heartbeat_expected = [False] * n
-        for rx in protocol.rx_messages:
-            if rx.kind is FeedbackKind.HEARTBEAT:
-                self.heartbeat_expected[rx.wheel] = True
-        # encoder frames: decode + counter check + wheel update fused per message id
-        self._fused = encoder_handlers(protocol, self.checker, self.estimator, self.last_rx)
+        self.heartbeat_expected = list(self.plan.heartbeat_expected)
+        handlers = self.estimator.handlers(self.plan, self.checker.follower, self.last_rx)
+        for e in self.plan.entries:
+            if e.kind is FeedbackKind.HEARTBEAT:
+                handlers[e.key] = self._heartbeat_handler(e)
+        self._handlers: dict[int, FrameHandler] = handlers
 
     def on_frame(self, key: int, data: bytes, stamp: float, now: float) -> OdometryStep | None:
         """One received data frame. ``key`` is the arbitration id, ``| EXT_FLAG`` for a 29-bit id."""
-        handle = self._fused.get(key)
-        if handle is not None:
-            return handle(data, stamp, now)
-        fb = self.checker.check(self.protocol.decode(key & ~EXT_FLAG, bool(key & EXT_FLAG), data, stamp))
-        if fb.kind is FeedbackKind.ENCODER:
-            step = self.estimator.on_encoder(fb.wheel, fb.timestamp, raw_count=fb.raw_count,
-                                             counter_spec=fb.counter_spec, position=fb.position_rad,
-                                             velocity=fb.velocity_rad_s, status=fb.status)
-            self.last_rx[fb.wheel] = now
-            return step
-        if fb.kind is FeedbackKind.STEERING:
-            self.estimator.on_steering(fb.wheel, fb.timestamp, fb.steering_rad)
-        else:
-            self.last_hb[fb.wheel] = now
-        return None
+        handle = self._handlers.get(key)
+        if handle is None:
+            raise _unknown(key)
+        return handle(data, stamp, now)
 
     def restart_clocks(self, now: float) -> None:
         """Timeouts count from ``now`` (start-up)."""
@@ -66,3 +69,23 @@ class FeedbackPipeline:
         """After a reconnect: counters and wheel baselines forgotten, odometry resumes without a jump."""
         self.estimator.rebaseline()
         self.checker.reset()
+
+    def _heartbeat_handler(self, e: RxPlan) -> Callable[[bytes, float, float], None]:
+        decode, i_cnt, wheel, last_hb = e.layout.unpack, e.layout.counter, e.wheel, self.last_hb
+        follow = self.checker.follower(e.source) if i_cnt >= 0 else None
+
+        def handle(data: bytes, stamp: float, now: float) -> None:
+            v = decode(data)  # DLC, CRC, ranges
+            if follow is not None:
+                follow(v[i_cnt])
+            last_hb[wheel] = now
+
+        return handle
+
+
+def _unknown(key: int) -> FrameError:
+    ext = key > 0x1FFFFFFF
+    aid = key & 0x1FFFFFFF
+    cid = f"0x{aid:08X} (extended)" if ext else f"0x{aid:03X}"
+    return FrameError(FrameError.UNKNOWN_ID, f"{cid}: not a frame this protocol receives", arbitration_id=aid,
+                      is_extended_id=ext)

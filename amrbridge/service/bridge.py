@@ -35,8 +35,7 @@ from amrbridge.can.bus import FrameReader, open_bus_from_section, send
 from amrbridge.can.protocol import EXT_FLAG, FrameError, Protocol, compile_protocol
 from amrbridge.config import Config
 from amrbridge.errors import LinkError
-from amrbridge.estimator import ImplausibleFeedback, OdometryStep
-from amrbridge.feedback import FeedbackPipeline
+from amrbridge.feedback import FeedbackPipeline, ImplausibleFeedback, OdometryStep
 from amrbridge.kinematics.wheels import WheelType
 from amrbridge.safety import Action, CommandGate, Infeasible, SlipFlag, TrackingCheck, redundancy, residual_check
 from amrbridge.service.handoff import LatestSlot, to_loop

@@ -19,7 +19,7 @@ from amrbridge.can import profiles as P
 from amrbridge.can.fastdecode import compile_decoder, crc8_sae_j1850_state, make_crc8_sae_j1850
 from amrbridge.can.profiles import ProtocolSpec
 from amrbridge.can.protocol.compiled import Protocol
-from amrbridge.can.protocol.frames import CommandPlan, Frame, Role, RxRoles, WheelPlan
+from amrbridge.can.protocol.frames import CommandPlan, Frame, Role, RxRoles, WheelPlan, frame_guard
 from amrbridge.can.protocol.host import feedback_decoder
 from amrbridge.can.protocol.layouts import RxLayout
 from amrbridge.can.protocol.records import (
@@ -89,9 +89,10 @@ class _Compiler:
         if crc is not None:
             prefix = message.frame_id.to_bytes(4 if cid.is_extended_id else 2, "little")
             crc_fn, crc_init = make_crc8_sae_j1850(prefix, message.length - 1), crc8_sae_j1850_state(prefix)
+        guard = frame_guard(cid, message.name, message.length, crc_fn)
         frame = Frame(message, cid, MappingProxyType(base), None if counter is None else counter.name,
                       None if counter is None else 1 << counter.length, crc_fn, crc_init,
-                      compile_decoder(message, checked=checked),
+                      compile_decoder(message, checked=checked, guard=guard),
                       frozenset(s.name for s in message.signals if s.is_float and s.length == 32))
         self.frames[message.name] = frame
         return frame

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 from amrbridge.can.protocol.records import Feedback, FrameError
@@ -19,27 +20,35 @@ class CounterChecker:
     (by 1..1+allowed_skips if frames may be dropped); a repeated counter (frozen firmware) is an error
     too. After an error it resynchronises on the frame it saw, so one glitch gives one error."""
 
-    __slots__ = ("_allowed", "_last", "_modulus", "_rx")
+    __slots__ = ("_allowed", "_followers", "_last", "_modulus", "_rx")
 
     def __init__(self, protocol: Protocol, *, allowed_skips: int = 0) -> None:
         self._rx = protocol.rx_messages
         self._modulus = [m.counter_modulus for m in self._rx]
         self._last: list[int | None] = [None] * len(self._rx)
         self._allowed = allowed_skips
+        self._followers = [None if m is None else self.follower(s) for s, m in enumerate(self._modulus)]
 
     def check(self, fb: Feedback) -> Feedback:
-        c = fb.counter
-        if c is None:
-            return fb
-        s = fb.source
-        last = self._last[s]
-        self._last[s] = c
-        if last is None:
-            return fb
-        mod = self._modulus[s]
-        if 1 <= (c - last) % mod <= 1 + self._allowed:
-            return fb
-        raise self.error(s, last, c)
+        """``fb`` if its rolling counter follows the last one of its message (or it has none)."""
+        if fb.counter is not None:
+            self._followers[fb.source](fb.counter)
+        return fb
+
+    def follower(self, source: int) -> Callable[[int], None]:
+        """``follow(counter)``: the check of rx message ``source`` alone (what :meth:`check` runs), for a
+        compiled frame handler that has the counter value at hand. Raises FrameError("counter")."""
+        last, mod, span, error = self._last, self._modulus[source], 1 + self._allowed, self.error
+        if mod is None:
+            raise ValueError(f"rx message {source} ({self._rx[source].name}) has no rolling counter")
+
+        def follow(c: int) -> None:
+            previous = last[source]
+            last[source] = c
+            if previous is not None and not 1 <= (c - previous) % mod <= span:
+                raise error(source, previous, c)
+
+        return follow
 
     def error(self, source: int, last: int, counter: int) -> FrameError:
         """The FrameError("counter") of rx message ``source`` seeing ``counter`` after ``last``."""

@@ -12,7 +12,7 @@ import bitstruct
 import can
 from cantools.database.errors import EncodeError
 
-from amrbridge.can.fastdecode import Decoder, RangeViolation
+from amrbridge.can.fastdecode import Decoder, Guard
 from amrbridge.can.protocol.records import EXT_MASK, STD_MASK, CanId, CommandKind, CounterSpec, FeedbackKind, FrameError
 
 FLOAT32_MAX = 3.4028234663852886e38
@@ -37,20 +37,11 @@ class Frame:
         return f"{self.can_id} {self.message.name}"
 
     def error(self, reason: str, what: str, signal: str | None = None) -> FrameError:
-        return FrameError(reason, f"{self.label}: {what}", arbitration_id=self.can_id.arbitration_id,
-                          is_extended_id=self.can_id.is_extended_id, frame=self.message.name, signal=signal)
+        return frame_error(self.can_id, self.message.name, reason, what, signal)
 
     def check_payload(self, data: bytes) -> tuple:
-        """DLC, CRC and range checks, then the decoded physical values (firmware side, not hot)."""
-        if len(data) != self.message.length:
-            raise self.error(FrameError.BAD_DLC,
-                             f"expected {self.message.length} data bytes, got {len(data)}")
-        if self.crc is not None and (want := self.crc(data)) != data[-1]:
-            raise self.error(FrameError.CRC, f"CRC 0x{data[-1]:02X} != computed 0x{want:02X}")
-        try:
-            return self.decoder.unpack(data)
-        except RangeViolation as e:
-            raise self.error(FrameError.RANGE, str(e), e.name) from None
+        """DLC, CRC and range checks, then the decoded physical values (the decoder is guarded)."""
+        return self.decoder.unpack(data)
 
     def encode(self, values: Mapping[str, float], counter: int, timestamp: float) -> can.Message:
         for name, value in values.items():
@@ -117,6 +108,22 @@ class WheelPlan:
     enable_off: int | None
     rx: tuple[RxRoles, ...]
     counter: CounterSpec | None
+
+
+def frame_error(cid: CanId, name: str, reason: str, what: str, signal: str | None = None) -> FrameError:
+    """The FrameError of message ``name`` on ``cid``: ``"0x201 ENC_FB_1: what"``."""
+    return FrameError(reason, f"{cid} {name}: {what}", arbitration_id=cid.arbitration_id,
+                      is_extended_id=cid.is_extended_id, frame=name, signal=signal)
+
+
+def frame_guard(cid: CanId, name: str, length: int, crc: Callable[[bytes], int] | None) -> Guard:
+    """What a received or sent frame is checked for before it is decoded: DLC, CRC, signal ranges."""
+    return Guard(
+        length_error=lambda got: frame_error(cid, name, FrameError.BAD_DLC, f"expected {length} data bytes, got {got}"),
+        crc=crc,
+        crc_error=lambda data, c: frame_error(cid, name, FrameError.CRC, f"CRC 0x{data[-1]:02X} != computed 0x{c:02X}"),
+        range_error=lambda e: frame_error(cid, name, FrameError.RANGE, str(e), e.name),
+    )
 
 
 def can_filters(ids: tuple[CanId, ...]) -> list[dict[str, Any]]:

@@ -9,7 +9,6 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
-from amrbridge.can.fastdecode import RangeViolation
 from amrbridge.can.protocol.counters import CounterChecker
 from amrbridge.can.protocol.frames import can_filters, state_value
 from amrbridge.can.protocol.layouts import RxLayout
@@ -103,9 +102,9 @@ class HostCodec:
 
 
 def feedback_decoder(lay: RxLayout) -> Callable[[bytes, float], Feedback]:
-    """The generic decoder of one rx message: DLC, CRC and range checks, then every field it carries as a
-    :class:`Feedback` (what :meth:`HostCodec.decode` returns)."""
-    unpack, length, crc, error = lay.unpack, lay.length, lay.crc, lay.error
+    """The generic decoder of one rx message: its guarded decoder (DLC, CRC, ranges), then every field it
+    carries as a :class:`Feedback` (what :meth:`HostCodec.decode` returns)."""
+    unpack = lay.unpack
     wheel, kind, source, enabled_state = lay.wheel, lay.kind, lay.source, lay.enabled_state
     i_pos, k_pos, i_vel, k_vel = lay.position, lay.position_factor, lay.velocity, lay.velocity_factor
     i_ang, k_ang = lay.steering_angle, lay.steering_angle_factor
@@ -116,14 +115,7 @@ def feedback_decoder(lay: RxLayout) -> Callable[[bytes, float], Feedback]:
     new = tuple.__new__
 
     def handle(data: bytes, timestamp: float) -> Feedback:
-        if len(data) != length:
-            raise error(FrameError.BAD_DLC, f"expected {length} data bytes, got {len(data)}")
-        if crc is not None and crc(data) != data[-1]:
-            raise error(FrameError.CRC, f"CRC 0x{data[-1]:02X} != computed 0x{crc(data):02X}")
-        try:
-            v = unpack(data)
-        except RangeViolation as e:
-            raise error(FrameError.RANGE, str(e), e.name) from None
+        v = unpack(data)  # raises FrameError: bad_dlc, crc, range
         pos = raw = vel = ang = rate = state = err = cnt = None
         if i_pos >= 0:
             pos = v[i_pos] * k_pos

@@ -20,14 +20,15 @@ __all__ = ["RxLayout", "SignalLayout"]
 class RxLayout:
     """How the decoded tuple of one rx message becomes wheel quantities.
 
-    ``unpack(data)`` is the message's precompiled decoder (tuple in DBC signal order; raises RangeViolation),
-    ``crc(data)`` its CRC-8 over ``data[:-1]`` or None (``crc_init``: the CRC register after the id prefix,
-    for a batch CRC with :data:`~amrbridge.can.fastdecode.CRC8_SAE_J1850_TABLE`), ``error(reason, what,
-    signal=None)`` builds the FrameError of this frame. Indices are positions in the decoded tuple, -1 when
-    the message has no such signal; ``*_factor`` converts the physical DBC value to SI. ``counter_spec``: the
-    wheel's tick counter when ``position`` is one (then the raw position is the count), else None.
-    ``signals``: the :class:`SignalLayout` of every decoded signal, in tuple order (None when the message's
-    layout needs the cantools fallback decoder). ``counter_modulus``: of the rolling counter (None: none)."""
+    ``unpack(data)`` is the message's precompiled, guarded decoder: it checks the DLC, the CRC and the
+    signal ranges (raising this frame's FrameError: bad_dlc, crc, range) and returns the physical values as
+    a tuple in DBC signal order. ``crc(data)`` is the CRC-8 over ``data[:-1]`` or None, ``crc_init`` the CRC
+    register after the id prefix (for a batch CRC with :data:`~amrbridge.can.fastdecode.CRC8_SAE_J1850_TABLE`),
+    ``error(reason, what, signal=None)`` builds the FrameError of this frame. Indices are positions in the
+    decoded tuple, -1 when the message has no such signal; ``*_factor`` converts the physical DBC value to SI.
+    ``counter_spec``: the wheel's tick counter when ``position`` is one (then the raw position is the count),
+    else None. ``signals``: the :class:`SignalLayout` of every decoded signal, in tuple order (None when the
+    message needs the cantools fallback decoder). ``counter_modulus``: of the rolling counter (None: none)."""
 
     key: int  # arbitration id | EXT_FLAG for 29-bit ids
     source: int  # index in Protocol.rx_messages
