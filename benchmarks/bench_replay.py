@@ -12,15 +12,19 @@ Figures (frames/s, median of runs):
 - ``cantools.memory``: the loop a user would write on the same in-memory frames: ``db.decode_message`` per
   frame, tick unwrapping, numpy ``lstsq`` forward kinematics per complete set, Euler integration;
 - ``fast.file``: ``amrbridge.replay_fast.replay_fast(path, …)``, what ``amrbridge replay`` runs on a plain candump
-  ``.log`` (numpy over the whole file: candump text → stamps / ids / payloads, DLC, CRC, range and counter checks
-  per id in one batch, set completion, forward kinematics, integration), checked against ``replay()``:
-  ``check.fast_vs_replay`` is the final position difference (steps, stamps and twists must be equal).
+  ``.log`` (the candump reader, then the batch executor of the feedback plan: DLC, CRC, range and counter checks
+  per id in one batch, wheel samples, the step rule, forward kinematics, integration), checked against
+  ``replay()``: ``check.fast_vs_replay`` is the final position difference (steps, stamps and twists must be equal);
+- ``fast.file.{old,new}``: the same, old vs new side by side — the baseline commit (``common.BASELINE``, extracted
+  with ``git archive``) and this tree, each in its own process, alternating for ``--runs`` rounds in this one
+  invocation; ``fast.file.ratio.new_over_old`` per round (no regression: ≥ 0.9).
 
 A cProfile of ``replay.file`` on the first frames names where the time goes (µs per frame, own time).
 """
 
 from __future__ import annotations
 
+import argparse
 import cProfile
 import math
 import pstats
@@ -123,6 +127,54 @@ def cantools_loop(messages, cfg, protocol) -> tuple[float, float, float, int]:
     return x, y, th, steps
 
 
+# --------------------------------------------------------------------------------------------------- old vs new
+
+
+def fast_worker(path: Path, reps: int) -> None:
+    """Worker: ``replay_fast`` of the log ``reps`` times after one warm-up, frames/s each (one JSON line); runs
+    against whichever amrbridge this process imports (common.run_worker)."""
+    import json
+
+    from amrbridge.can.protocol import compile_protocol
+    from amrbridge.replay_fast import replay_fast
+
+    cfg = common.bench_config(CONFIG)
+    protocol = compile_protocol(cfg.protocol)
+    model, integ = cfg.drive.model, cfg.drive.odometry.integration
+    rates, steps = [], None
+    for r in range(reps + 1):
+        t = time.perf_counter()
+        res = replay_fast(path, protocol, model, integ)
+        if res is None:
+            raise RuntimeError("replay_fast stepped aside")
+        if r:
+            rates.append(res.frames / (time.perf_counter() - t))
+        steps = res.steps
+    print(json.dumps({"frames_per_s": rates, "steps": steps, "pose": [res.pose.x, res.pose.y, res.pose.theta]}),
+          flush=True)
+
+
+def fast_side_by_side(path: Path, args, rep: Reporter, extra: dict) -> None:
+    import statistics
+
+    tree = common.source_tree(common.BASELINE)
+    script = Path(__file__).resolve()
+    runs: dict[str, list[float]] = {"old": [], "new": []}
+    steps: dict[str, int] = {}
+    for r in range(args.runs):
+        for variant in (("old", "new") if r % 2 == 0 else ("new", "old")):
+            (row,) = common.run_worker(script, tree if variant == "old" else None, "--fast-worker", str(path),
+                                       "--reps", str(args.reps))
+            runs[variant].append(statistics.median(row["frames_per_s"]))
+            steps[variant] = row["steps"]
+    note = "replay_fast of the log, each in its own process, alternating"
+    for variant, vals in runs.items():
+        rep.figure(f"fast.file.{variant}.frames_per_s", vals, "frames/s", **extra, baseline=common.BASELINE,
+                   steps=steps[variant], note=note)
+    rep.figure("fast.file.ratio.new_over_old", [n / o for n, o in zip(runs["new"], runs["old"], strict=True)], "x",
+               **extra, baseline=common.BASELINE, note="same round; >= 0.9 is the no-regression bound")
+
+
 # --------------------------------------------------------------------------------------------------- main
 
 
@@ -130,14 +182,20 @@ def main(argv: list[str] | None = None) -> int:
     p = common.base_parser(__doc__.splitlines()[0], blas_threads=1)
     p.add_argument("--frames", type=int, default=None, help="frames in the log (default 1 M)")
     p.add_argument("--profile-frames", type=int, default=200_000)
+    p.add_argument("--reps", type=int, default=None, help="replay_fast passes per worker process (median)")
+    p.add_argument("--fast-worker", metavar="LOG", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     common.limit_blas_threads(args.blas_threads or None)
+    if args.fast_worker:
+        fast_worker(Path(args.fast_worker), args.reps or 1)
+        return 0
     if args.quick:
         args.frames = args.frames or 5000
         args.runs = args.runs or 1
         args.profile_frames = 2000
     args.frames = args.frames or 1_000_000
     args.runs = args.runs or 3
+    args.reps = args.reps or (1 if args.quick else 3)
     import can
     import numpy as np
 
@@ -211,6 +269,7 @@ def main(argv: list[str] | None = None) -> int:
         rep.figure("check.fast_vs_replay", None, "m", **extra, note=f"not applicable: {why[-1] if why else '?'}")
     if gen_s is not None:
         rep.figure("log_generation_s", gen_s, "s", **extra, note="once, cached (firmware encoder)")
+    fast_side_by_side(path, args, rep, extra)
     # where the time goes
     prof = cProfile.Profile()
     k = min(args.profile_frames, N)

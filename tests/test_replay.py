@@ -336,3 +336,12 @@ def test_rolling_counter_gaps_are_counted_as_the_bridge_does(diff, diff_log):
     # how the (tick-quantised, so not quite constant) step twists compose into arcs: ~1e-7 m here
     assert abs(res.pose.theta - clean.pose.theta) < 1e-12
     assert math.hypot(res.pose.x - clean.pose.x, res.pose.y - clean.pose.y) < 1e-6
+
+
+def test_cli_verbose_prints_the_feedback_plan(capsys, log_file):
+    code, _, err = run(capsys, "replay", "-c", CFG / "differential.yaml", log_file, "-q", "-v")
+    assert code == 0
+    plan = [line for line in err.splitlines() if line.startswith("plan: ")]
+    assert plan[0] == ("plan: ENC_FB_1 (0x201): wheel left counter|velocity; "
+                       "checks bad_dlc, crc, range, counter, implausible")
+    assert len(plan) == 4 and "replay: fast path" in err

@@ -1,10 +1,11 @@
 """``amrbridge replay``: odometry from a recorded CAN log (candump ``.log``, ``.asc``, ``.blf``, …).
 
 The log is read with python-can's ``can.LogReader`` (format from the suffix, ``.gz`` allowed), every frame
-goes through the robot's protocol and the estimator (:func:`amrbridge.replay.replay`) and the final pose
-is printed as one JSON line. A plain candump ``.log`` (or ``.log.gz``) is first tried with the vectorised
-:func:`amrbridge.replay_fast.replay_fast` (same result, ~20× faster), which steps aside for anything it cannot
-reproduce exactly; ``--exact`` skips it, ``--verbose`` says which path ran and why::
+goes through the bridge's own feedback pipeline (:func:`amrbridge.replay.replay`) and the final pose is
+printed as one JSON line. A plain candump ``.log`` (or ``.log.gz``) is first tried with the vectorised
+:func:`amrbridge.replay_fast.replay_fast` (the batch executor of the same feedback plan: same result, ~20×
+faster), which steps aside for anything it cannot reproduce exactly; ``--exact`` skips it, ``--verbose`` says
+which path ran and why, and prints the feedback plan (what each consumed id is, how it is checked)::
 
     {"x": 1.66, "y": 1.55, "theta": 1.5, "frames": 1503, "steps": 500, "duration": 5.01,
      "used": 1503, "ignored": 0, "bad": {}}
@@ -35,8 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--progress", action="store_true", help="progress bar on stderr even if it is no TTY")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.add_argument("--exact", action="store_true",
-                   help="always the per-frame path (python-can reader, decode and estimator per frame)")
-    p.add_argument("--verbose", "-v", action="store_true", help="say on stderr which replay path ran, and why")
+                   help="always the per-frame path (python-can reader, the bridge's feedback pipeline per frame)")
+    p.add_argument("--verbose", "-v", action="store_true",
+                   help="say on stderr which replay path ran and why, and print the feedback plan")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -47,6 +49,11 @@ def main(args: argparse.Namespace) -> int:
 
     cfg = config_of(args)
     protocol = compile_protocol(cfg.protocol)
+    if args.verbose:
+        from amrbridge.feedback import compile_plan
+
+        for line in compile_plan(protocol, cfg.drive.model, max_speed=cfg.control.max_feedback_speed).describe():
+            print(f"plan: {line}", file=sys.stderr)
     plt = _pyplot() if args.plot else None  # fail before the (possibly long) replay
     path = Path(args.log)
     reader = _open_log(path, UsageError)

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from amrbridge.can.protocol.records import FeedbackKind, FrameError
+from amrbridge.can.protocol.records import EXT_FLAG, CanId, FeedbackKind, FrameError
 from amrbridge.feedback.estimator import Estimator, FrameHandler, OdometryStep
 from amrbridge.feedback.plan import RxPlan, compile_plan
 from amrbridge.kinematics.model import DriveModel
@@ -84,8 +84,6 @@ class FeedbackPipeline:
 
 
 def _unknown(key: int) -> FrameError:
-    ext = key > 0x1FFFFFFF
-    aid = key & 0x1FFFFFFF
-    cid = f"0x{aid:08X} (extended)" if ext else f"0x{aid:03X}"
-    return FrameError(FrameError.UNKNOWN_ID, f"{cid}: not a frame this protocol receives", arbitration_id=aid,
-                      is_extended_id=ext)
+    cid = CanId(key & ~EXT_FLAG, bool(key & EXT_FLAG))
+    return FrameError(FrameError.UNKNOWN_ID, f"{cid}: not a frame this protocol receives",
+                      arbitration_id=cid.arbitration_id, is_extended_id=cid.is_extended_id)

@@ -46,7 +46,7 @@ _FLAG_BITS = {"flag_enabled": FeedbackStatus.ENABLED, "flag_fault": FeedbackStat
 _RX_SIGNAL_KEYS = ("position", "velocity", "steering_angle", "steering_rate", "heartbeat_state",
                    "heartbeat_error")
 #: the roles whose values the decoder range-checks
-CHECKED_ROLES = ("position", "velocity", "steering_angle", "steering_rate", "heartbeat_state")
+_CHECKED = ("position", "velocity", "steering_angle", "steering_rate", "heartbeat_state")
 _CMD_SIGNAL_KEYS = ("setpoint_velocity", "setpoint_steering", "setpoint_mode", "enable_state",
                     "host_heartbeat_state")
 
@@ -259,7 +259,7 @@ class _Compiler:
             flags = tuple((s.name, int(_FLAG_BITS[k])) for k in _FLAG_BITS
                           if (s := anywhere.get(k, {}).get(msg.name)) is not None)
             counter, crc = extras(msg)
-            checked = {r.signal for k, r in roles.items() if k in CHECKED_ROLES}
+            checked = {r.signal for k, r in roles.items() if k in _CHECKED}
             frame = self.frame(msg, checked, counter, crc)
             kind = (FeedbackKind.ENCODER if {"position", "velocity"} & roles.keys() else
                     FeedbackKind.STEERING if {"steering_angle", "steering_rate"} & roles.keys() else
