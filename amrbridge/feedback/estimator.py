@@ -140,6 +140,8 @@ class Estimator:
         self._measured = tuple(i for i, w in enumerate(model.wheels)
                                if w.measured and w.type not in (WheelType.CASTOR, WheelType.SPHERICAL))
         self._is_measured = tuple(i in self._measured for i in range(model.n_wheels))
+        self._measured_states = tuple(self.wheels[i] for i in self._measured)
+        self._states = tuple(zip(self.wheels, self._is_measured, strict=True))
         self._steer = [i for i, w in enumerate(model.wheels) if w.type is WheelType.STEERABLE]
         self._steer_slot = [-1] * model.n_wheels  # wheel index → position in the steering array
         for k, i in enumerate(self._steer):
@@ -368,11 +370,10 @@ class Estimator:
         return False
 
     def _set_time(self) -> float:
-        """T: the earliest of the measured wheels' latest sample stamps."""
-        wheels = self.wheels
+        """T: the earliest of the measured wheels' latest sample stamps (-inf while one has none)."""
         t_set = math.inf
-        for i in self._measured:
-            t = wheels[i].last_stamp
+        for w in self._measured_states:
+            t = w.last_stamp
             if t is None:
                 return -math.inf
             if t < t_set:
@@ -384,19 +385,19 @@ class Estimator:
         two latest samples both lie after ``t_set`` without a sample before it starts from the earlier)."""
         for w in self.wheels:
             w.base = w.prev_position
-        self._align(t_set, t_set)
+        self._align(t_set, t_set, 1.0)
         self._step_stamp = t_set
 
-    def _align(self, t_set: float, t_prev: float) -> list[float]:
+    def _align(self, t_set: float, t_prev: float, dt: float) -> list[float]:
         """Every wheel's angle at ``t_set`` (interpolated between its samples around it) becomes its base; the
-        travel of each since the previous base. A measured wheel stays fresh if its latest sample lies CARRY
-        of its sample interval or more after ``t_set``; ``self._missing`` counts the others."""
-        travel = []
+        speed of each since the previous base, over ``dt``. A measured wheel stays fresh if its latest sample
+        lies CARRY of its sample interval or more after ``t_set``; ``self._missing`` counts the others."""
+        speeds = []
         missing = 0
-        for i, w in enumerate(self.wheels):
+        for w, measured in self._states:
             t = w.last_stamp
             if t is None:  # never reported (an unmeasured wheel)
-                travel.append(0.0)
+                speeds.append(0.0)
                 continue
             if t > t_set:
                 t0 = w.prev_stamp
@@ -411,14 +412,14 @@ class Estimator:
             else:
                 phi = w.position
                 fresh = False
-            if self._is_measured[i]:
+            if measured:
                 w.fresh = fresh
                 if not fresh:
                     missing += 1
-            travel.append(phi - w.base)
+            speeds.append((phi - w.base) / dt)
             w.base = phi
         self._missing = missing
-        return travel
+        return speeds
 
     def _step(self) -> OdometryStep | None:
         t_prev = self._step_stamp
@@ -426,7 +427,11 @@ class Estimator:
             if not self._start() or self._missing:
                 return None
             t_prev = self._step_stamp  # every wheel already has a sample of the first set
-        t_set = self._set_time()
+        t_set = math.inf  # the earliest of the measured wheels' latest sample stamps
+        for w in self._measured_states:
+            t = w.last_stamp
+            if t < t_set:
+                t_set = t
         dt = t_set - t_prev
         if not dt >= MIN_STEP:  # too short: the travel goes into the next set; time went back: restart there
             for i in self._measured:
@@ -439,8 +444,7 @@ class Estimator:
                         w.prev_stamp = w.last_stamp
                 self._step_stamp = t_set
             return None
-        travel = self._align(t_set, t_prev)
-        speeds = tuple([d / dt for d in travel])
+        speeds = tuple(self._align(t_set, t_prev, dt))
         if self._fast and self.weights is None:  # fixed geometry: precomputed gains, no numpy per step
             vx, vy, wz, residual = self.model.forward_fixed(speeds)
             wheel_res, raw = None, residual
