@@ -649,6 +649,35 @@ def test_two_wheels_one_message():
     assert e.value.path == "protocol.wheels[1].messages.feedback" and "wheels[0]" in str(e.value)
 
 
+def test_a_database_in_memory_compiles_like_its_file(custom_dbc, vesc):
+    # e.g. generated from a CANopen object dictionary: the compiler reads no file
+    db = cantools.database.load_file(custom_dbc, database_format="dbc", strict=True)
+    spec = ProtocolSpec("custom", "/nowhere/not-read.dbc", custom(custom_dbc).wheels)
+    mem, from_file = compile_protocol(spec, db), compile_protocol(custom(custom_dbc))
+    assert mem.dbc_path == "<in-memory>" and from_file.dbc_path == custom_dbc
+    (msg,) = from_file.encode_feedback(0, 1.0, -2.0, counter=4)
+    assert mem.decode_message(msg) == from_file.decode_message(msg)
+    assert mem.rx_ids == from_file.rx_ids and mem.tx_ids == from_file.tx_ids
+    # a path overrides the spec's
+    links = (WheelLink("left", 23, gear_ratio=5.0, pole_pairs=7), WheelLink("right", 24, gear_ratio=5.0, pole_pairs=7))
+    other = compile_protocol(ProtocolSpec("vesc", None, links), DBC_DIR / "vesc.dbc")
+    assert other.dbc_path == str(DBC_DIR / "vesc.dbc") and other.rx_ids == vesc.rx_ids
+    with pytest.raises(ConfigError, match="cannot load DBC") as e:
+        compile_protocol(spec, "/nowhere/missing.dbc")
+    assert e.value.path == "protocol.dbc"
+
+
+def test_the_records_load_neither_cantools_nor_python_can():
+    # the core (records, layouts, the feedback plan, the estimator, the batch executor) imports no codec library
+    import subprocess
+    import sys
+
+    code = ("import sys; import amrbridge.can.protocol, amrbridge.feedback, amrbridge.feedback.batch, "
+            "amrbridge.sim.plant; print(sorted(m for m in ('can', 'cantools', 'zenoh') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.strip() == "[]"
+
+
 def test_unloadable_dbc(tmp_path):
     with pytest.raises(ConfigError) as e:
         spec = ProtocolSpec("custom", str(tmp_path / "nope.dbc"), (WheelLink("w", messages=CUSTOM_MAP),))
