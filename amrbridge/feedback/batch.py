@@ -199,8 +199,7 @@ class _Samples:
 def _samples(plan: FeedbackPlan, wheel: int, feeds: dict, stamps: np.ndarray) -> _Samples:
     """The wheel's samples (the estimator's rule for wheel samples, see its module docstring)."""
     position, speed = feeds.get("position"), feeds.get("speed")
-    both = any(e.velocity_only for e in plan.wheel_entries(wheel)) and any(
-        e.carries.position for e in plan.wheel_entries(wheel))
+    both = plan.mixed[wheel]
     empty = _Samples(np.empty(0, np.int64), np.empty(0), np.empty(0))
     max_speed = plan.max_speed
     if not both:

@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from amrbridge.can.protocol.records import TAU, FeedbackKind
-from amrbridge.feedback.plan import FeedbackPlan, RxPlan
+from amrbridge.feedback.plan import FeedbackPlan, RxPlan, measured_wheels
 from amrbridge.feedback.rules import CARRY, JUMP_WINDOW, MIN_STEP, ImplausibleFeedback
 from amrbridge.kinematics.model import DriveModel
 from amrbridge.kinematics.wheels import WheelType
@@ -137,8 +137,7 @@ class Estimator:
         self.max_speed = max_speed  # rad/s: faster feedback is refused (ImplausibleFeedback)
         self.integration = integration
         self.wheels = [WheelState(w.name) for w in model.wheels]
-        self._measured = tuple(i for i, w in enumerate(model.wheels)
-                               if w.measured and w.type not in (WheelType.CASTOR, WheelType.SPHERICAL))
+        self._measured = measured_wheels(model)
         self._is_measured = tuple(i in self._measured for i in range(model.n_wheels))
         self._measured_states = tuple(self.wheels[i] for i in self._measured)
         self._states = tuple(zip(self.wheels, self._is_measured, strict=True))
@@ -195,9 +194,7 @@ class Estimator:
         for e in plan.entries:
             check = follow(e.source) if e.layout.counter >= 0 else None
             if e.kind is FeedbackKind.ENCODER:
-                both = any(o.velocity_only for o in plan.wheel_entries(e.wheel)) and any(
-                    o.carries.position for o in plan.wheel_entries(e.wheel))
-                out[e.key] = self._encoder_handler(e, both, check, received)
+                out[e.key] = self._encoder_handler(e, plan.mixed[e.wheel], check, received)
             elif e.kind is FeedbackKind.STEERING:
                 out[e.key] = self._steering_handler(e, check)
         return out
@@ -205,7 +202,7 @@ class Estimator:
     def _encoder_handler(self, e: RxPlan, both: bool, follow: Callable[[int], None] | None,
                          received: MutableSequence[float]) -> FrameHandler:
         """One encoder receive id: decode and check, then the wheel's sample (module docstring). ``both``: the
-        wheel has position frames and velocity-only frames (VESC)."""
+        wheel has position frames and velocity-only frames (VESC: ``plan.mixed``)."""
         lay = e.layout
         decode, i_cnt = lay.unpack, lay.counter
         i_pos, k_pos, i_vel, k_vel = lay.position, lay.position_factor, lay.velocity, lay.velocity_factor

@@ -28,7 +28,7 @@ if TYPE_CHECKING:
     from amrbridge.can.protocol.compiled import Protocol
     from amrbridge.kinematics.model import DriveModel
 
-__all__ = ["Carries", "FeedbackPlan", "RxPlan", "compile_plan"]
+__all__ = ["Carries", "FeedbackPlan", "RxPlan", "compile_plan", "measured_wheels"]
 
 
 class Carries(Flag):
@@ -80,8 +80,9 @@ class RxPlan:
 @dataclass(frozen=True, slots=True)
 class FeedbackPlan:
     """The whole plan: ``entries`` in ``Protocol.rx_messages`` order, ``by_key`` the same by receive key;
-    ``measured`` the wheel indices whose samples make a set; ``heartbeat_expected`` per wheel;
-    ``max_speed`` [rad/s] the plausibility bound (inf: none)."""
+    ``measured`` the wheel indices whose samples make a set; ``heartbeat_expected`` per wheel; ``mixed`` per
+    wheel: it has position frames *and* speed-only frames (VESC STATUS_5 and STATUS), so its speed frames move
+    it only while its position frames are missing; ``max_speed`` [rad/s] the plausibility bound (inf: none)."""
 
     protocol: Protocol
     model: DriveModel
@@ -90,6 +91,7 @@ class FeedbackPlan:
     by_key: Mapping[int, RxPlan]
     measured: tuple[int, ...]
     heartbeat_expected: tuple[bool, ...]
+    mixed: tuple[bool, ...]
 
     def wheel_entries(self, wheel: int) -> tuple[RxPlan, ...]:
         return tuple(e for e in self.entries if e.wheel == wheel)
@@ -105,6 +107,12 @@ class FeedbackPlan:
         return out
 
 
+def measured_wheels(model: DriveModel) -> tuple[int, ...]:
+    """The wheels whose encoder samples make up a set: measured, and not a castor or spherical wheel."""
+    return tuple(i for i, w in enumerate(model.wheels)
+                 if w.measured and w.type not in (WheelType.CASTOR, WheelType.SPHERICAL))
+
+
 def compile_plan(protocol: Protocol, model: DriveModel, *, max_speed: float = math.inf) -> FeedbackPlan:
     """The plan of ``protocol`` for ``model`` (the protocol's wheel index is the drive's wheel order).
 
@@ -115,8 +123,7 @@ def compile_plan(protocol: Protocol, model: DriveModel, *, max_speed: float = ma
         raise ValueError(f"protocol has {len(protocol.wheels)} wheels, the drive model {model.n_wheels}")
     if not max_speed > 0:
         raise ValueError(f"max_speed must be > 0 rad/s (inf: no bound), got {max_speed!r}")
-    measured = tuple(i for i, w in enumerate(model.wheels)
-                     if w.measured and w.type not in (WheelType.CASTOR, WheelType.SPHERICAL))
+    measured = measured_wheels(model)
     entries = []
     for lay in protocol.rx_layouts:
         carries = Carries(0)
@@ -139,9 +146,9 @@ def compile_plan(protocol: Protocol, model: DriveModel, *, max_speed: float = ma
             checks.append(IMPLAUSIBLE)
         entries.append(RxPlan(lay.key, lay.name, lay.wheel, model.wheels[lay.wheel].name, lay.kind, carries,
                               lay.wheel in measured, tuple(checks), lay))
-    hb = [False] * model.n_wheels
-    for e in entries:
-        if e.kind is FeedbackKind.HEARTBEAT:
-            hb[e.wheel] = True
+    hb = tuple(any(e.wheel == i and e.kind is FeedbackKind.HEARTBEAT for e in entries)
+               for i in range(model.n_wheels))
+    mixed = tuple(any(e.wheel == i and e.velocity_only for e in entries) and
+                  any(e.wheel == i and e.carries.position for e in entries) for i in range(model.n_wheels))
     return FeedbackPlan(protocol, model, max_speed, tuple(entries), MappingProxyType({e.key: e for e in entries}),
-                        measured, tuple(hb))
+                        measured, hb, mixed)
