@@ -307,3 +307,46 @@ def test_integration_method_is_the_configured_one():
     want = integrate(Pose2D(), Twist2D(*TWIST), steps[-1].stamp - (START + 1e-4))
     err = {m: math.hypot(pp.x - want.x, pp.y - want.y) for m, pp in poses.items()}
     assert err[Integration.EXACT] < err[Integration.RK2] < err[Integration.EULER]
+
+
+def test_a_vesc_whose_tachometer_frames_stop_is_integrated_from_its_speed(tmp_path):
+    # STATUS_5 missing from 0.3 s to 0.6 s: the speed carries the wheels through the gap (steps go on, at the
+    # same rate; one step at each end of the gap is irregular: the first speed frame cannot know the tachometer
+    # frame is missing, and the tachometer's return is a sample of its own), and the tachometer takes over
+    # again after it: the pose is the one with the frames, to the speed's resolution over the gap
+    from feedback_logs import write_log
+
+    from amrbridge.replay_fast import replay_fast
+
+    cfg, p, pipe = setup("vesc_differential")
+    _, _, full = setup("vesc_differential")
+    model = cfg.drive.model
+    angle, speed = constant(model)
+    msgs = cycles(p, 101, angle, speed)
+    gap = [m for m in msgs if not (m.arbitration_id >> 8 == 27 and START + 0.3 <= m.timestamp < START + 0.6)]
+    steps, bad = feed(pipe, gap)
+    clean, _ = feed(full, msgs)
+    assert bad == {} and len(clean) == 100 and len(steps) == 100
+    assert len([s for s in steps if abs(s.dt - DT) > 2e-4]) <= 3
+    link = cfg.protocol.wheels[0]
+    erpm = TAU / 60 / (link.pole_pairs * link.gear_ratio)
+    r, d = model.wheels[0].radius, model.wheels[0].l
+    a, b = pipe.estimator.pose, full.estimator.pose
+    assert abs(a.theta - b.theta) <= r * erpm * 0.3 / d + 2 * r * TAU / p.wheels[0].counter.ticks_per_wheel_rev / d
+    reasons: list[str] = []
+    assert replay_fast(write_log(tmp_path / "gap.log", gap), p, model, explain=reasons.append) is None
+    assert "missing mid-log" in reasons[0]
+
+
+def test_duplicated_frames_change_nothing():
+    # ODrive frames have no rolling counter: a frame received twice is one more sample of the same angle
+    cfg, p, once = setup("mecanum")
+    _, _, twice = setup("mecanum")
+    angle, speed = constant(cfg.drive.model, np.array([0.3, -0.2, 0.4]))
+    msgs = cycles(p, 60, angle, speed)
+    doubled = [m for m in msgs for _ in range(2 if m.timestamp > START + 0.2 else 1)]
+    a, bad_a = feed(once, msgs)
+    b, bad_b = feed(twice, doubled)
+    assert bad_a == bad_b == {} and len(b) == len(a)
+    pa, pb = once.estimator.pose, twice.estimator.pose
+    assert math.hypot(pa.x - pb.x, pa.y - pb.y) < 1e-9 and abs(pa.theta - pb.theta) < 1e-9

@@ -15,7 +15,8 @@ angle since start:
   frame's stamp); later position frames continue from the previous position frame, so the counter, which
   saw every tick, overrides what the speed estimated across a gap.
 
-The first sample of a wheel is its baseline: φ continues from where it was (0 at start).
+The first sample of a wheel is its baseline: φ continues from where it was (0 at start). A sample with the
+stamp of the wheel's latest one (a repeated frame) only replaces that sample's angle.
 
 **Steps: the one rule.** A step is made when every measured wheel has a sample newer than the previous step
 (a *complete set*). Its time T is the earliest of the measured wheels' latest sample stamps — the last
@@ -293,6 +294,9 @@ class Estimator:
                 w.position = w.prev_position = w.base = phi
                 if measured:
                     baseline(stamp)
+                return None
+            if stamp == t_last:  # the wheel's latest sample again (a repeated frame): it only replaces its angle
+                w.position = phi
                 return None
             w.prev_stamp = t_last
             w.prev_position = w.position
