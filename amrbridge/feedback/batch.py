@@ -99,7 +99,7 @@ def run(frames: Frames, plan: FeedbackPlan, integration: Integration = Integrati
     at = np.minimum(np.searchsorted(keys, key), len(keys) - 1)
     entry_of = np.where(keys[at] == key, at, -1)
     used = int(np.count_nonzero(entry_of >= 0))
-    per_wheel: list[dict[str, tuple[RxPlan, np.ndarray, dict[int, np.ndarray]]]] = [{} for _ in plan.model.wheels]
+    per_wheel: list[dict[str, tuple[RxPlan, np.ndarray, _Values]]] = [{} for _ in plan.model.wheels]
     for j, e in enumerate(entries):
         idx = np.flatnonzero(entry_of == j)
         if not len(idx):
@@ -115,9 +115,17 @@ def run(frames: Frames, plan: FeedbackPlan, integration: Integration = Integrati
 
 
 # ---------------------------------------------------------------------------------------------- frames
-def _checked(e: RxPlan, frames: Frames, idx: np.ndarray, max_speed: float) -> dict[int, np.ndarray]:
-    """The frames ``idx`` of receive id ``e`` checked as its plan says; the physical value of each signal
-    the wheel sample needs (by index in the decoded tuple)."""
+@dataclass(frozen=True)
+class _Values:
+    """What the wheel samples need of one receive id's frames: the position signal's physical value (None:
+    none), the wheel speed [rad/s] (None: none)."""
+
+    position: np.ndarray | None
+    speed: np.ndarray | None
+
+
+def _checked(e: RxPlan, frames: Frames, idx: np.ndarray, max_speed: float) -> _Values:
+    """The frames ``idx`` of receive id ``e``, checked as its plan says."""
     lay = e.layout
     if np.any(frames.dlc[idx] != lay.length):
         raise NotApplicable(f"{e.name}: a frame whose DLC is not {lay.length} (bad_dlc)")
@@ -148,14 +156,12 @@ def _checked(e: RxPlan, frames: Frames, idx: np.ndarray, max_speed: float) -> di
         c = value(lay.counter)
         if np.any((c[1:] - c[:-1]) % lay.counter_modulus != 1):
             raise NotApplicable(f"{e.name}: the rolling counter does not advance by one (counter)")
+    speed = None
     if lay.velocity >= 0:
         speed = value(lay.velocity) * lay.velocity_factor
         if not np.all(np.abs(speed) <= max_speed):
             raise NotApplicable(f"{e.name}: a speed beyond {max_speed} rad/s or NaN (implausible)")
-        values[lay.velocity] = speed
-    if lay.position >= 0:
-        value(lay.position)
-    return values
+    return _Values(value(lay.position) if lay.position >= 0 else None, speed)
 
 
 def signal_values(e: RxPlan, rows: np.ndarray, i: int) -> np.ndarray:
@@ -208,7 +214,7 @@ def _samples(plan: FeedbackPlan, wheel: int, feeds: dict, stamps: np.ndarray) ->
             return _position_track(e, idx, values, stamps[idx], 0.0, max_speed)
         if speed is not None:
             e, idx, values = speed
-            return _speed_track(idx, stamps[idx], values[e.layout.velocity], 0.0)
+            return _speed_track(idx, stamps[idx], values.speed, 0.0)
         return empty
     # position and speed-only frames: speed integration until the first position frame, then position only
     p_idx = position[1] if position is not None else np.empty(0, np.int64)
@@ -217,7 +223,7 @@ def _samples(plan: FeedbackPlan, wheel: int, feeds: dict, stamps: np.ndarray) ->
         if speed is None:
             return empty
         e, idx, values = speed
-        return _speed_track(idx, stamps[idx], values[e.layout.velocity], 0.0)
+        return _speed_track(idx, stamps[idx], values.speed, 0.0)
     first = p_idx[0]
     before = s_idx < first
     after = s_idx[~before]
@@ -229,11 +235,10 @@ def _samples(plan: FeedbackPlan, wheel: int, feeds: dict, stamps: np.ndarray) ->
                                 "(speed integration between position frames)")
     e_p, _, p_values = position
     if np.any(before):
-        e_s, _, s_values = speed
-        v = s_values[e_s.layout.velocity][before]
+        v = speed[2].speed[before]
         head = _speed_track(s_idx[before], stamps[s_idx[before]], v, 0.0)
         # anchored where the speed took the wheel: the latest speed (the position frame's own, if it has one)
-        velocity = p_values[e_p.layout.velocity][0] if e_p.layout.velocity >= 0 else v[-1]
+        velocity = p_values.speed[0] if p_values.speed is not None else v[-1]
         anchor = head.angle[-1] + velocity * (stamps[first] - head.stamp[-1])
         tail = _position_track(e_p, p_idx, p_values, stamps[p_idx], anchor, max_speed, baseline=False)
         return _Samples(np.concatenate((head.index, tail.index)), np.concatenate((head.stamp, tail.stamp)),
@@ -241,12 +246,12 @@ def _samples(plan: FeedbackPlan, wheel: int, feeds: dict, stamps: np.ndarray) ->
     return _position_track(e_p, p_idx, p_values, stamps[p_idx], 0.0, max_speed)
 
 
-def _position_track(e: RxPlan, idx: np.ndarray, values: dict, stamp: np.ndarray, start: float, max_speed: float,
-                    *, baseline: bool = True) -> _Samples:
+def _position_track(e: RxPlan, idx: np.ndarray, values: _Values, stamp: np.ndarray, start: float,
+                    max_speed: float, *, baseline: bool = True) -> _Samples:
     """Position samples: the first frame the baseline (``baseline``) or an anchor at ``start`` (not a sample),
     then φ continued by each change of the position (the handler's tick unwrapping / angle difference)."""
     lay = e.layout
-    value = values[lay.position]
+    value = values.position
     spec = lay.counter_spec
     if spec is None:  # an angle: Δ of (value × factor)
         reading = value * lay.position_factor
