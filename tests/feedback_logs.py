@@ -83,10 +83,10 @@ def twist_at(t: float, holonomic: bool = False) -> np.ndarray:
 
 
 def simulated_log(p: Protocol, model, seconds: float = 9.0, *, holonomic: bool = False, substeps: int = 10,
-                  skew: float = SKEW) -> tuple[list[can.Message], Plant]:
+                  skew: float = SKEW, keep: Keep | None = None) -> tuple[list[can.Message], Plant]:
     """The firmware simulator's plant (first-order lag, acceleration limit) following :func:`twist_at`, its
     encoders read at each frame's own stamp (the plant is stepped between the frames of a cycle); the plant
-    holds the ground truth at the end (the robot at rest)."""
+    holds the ground truth at the end (the robot at rest). ``keep(wheel, msg, t)`` drops frames."""
     plant = Plant(model, PlantParams(time_constant=0.05, max_acceleration=20.0, setpoint_timeout=1e9,
                                      start_enabled=True))
     n, dt = model.n_wheels, 1.0 / RATE
@@ -99,8 +99,10 @@ def simulated_log(p: Protocol, model, seconds: float = 9.0, *, holonomic: bool =
             angle, speed = plant.encoder(i)
             for m in p.encode_feedback(i, angle, speed, counter=k):
                 m.timestamp = START + t + i * skew
-                out.append(m)
-            plant.step(skew)
+                if keep is None or keep(i, m, t):
+                    out.append(m)
+            if skew:
+                plant.step(skew)
         for _ in range(substeps):
             plant.step((dt - n * skew) / substeps)
     return out, plant

@@ -106,6 +106,19 @@ async def live(cfg_path: Path, msgs: list[can.Message]):
         return bridge.estimator.pose, bridge.estimator.seq, dict(bridge.counters.bad_frames)
 
 
+def replay_file(path: Path, cfg, p):
+    with can.LogReader(path) as reader:
+        return replay(reader, p, cfg.drive.model, cfg.drive.odometry.integration,
+                      max_speed=cfg.control.max_feedback_speed)
+
+
+def assert_same_steps(a, b) -> None:
+    assert (a.steps, a.used, a.bad) == (b.steps, b.used, b.bad)
+    for c in ("t", "vx", "vy", "wz"):
+        assert np.array_equal(getattr(a, c), getattr(b, c)), c
+    assert math.hypot(a.pose.x - b.pose.x, a.pose.y - b.pose.y) < 1e-9 and abs(a.pose.theta - b.pose.theta) < 1e-9
+
+
 @pytest.mark.parametrize("name, case", CASES)
 def test_replay_batch_and_live_agree_with_the_truth(tmp_path, name, case):
     cfg, p, twist, inv, msgs, from_t = make(name, case)
@@ -114,19 +127,17 @@ def test_replay_batch_and_live_agree_with_the_truth(tmp_path, name, case):
     assert per_frame.bad == {} and per_frame.used == len(msgs)
     assert per_frame.steps == CYCLES - 1  # the first cycle baselines, the clock starts at its latest sample
 
-    # the batch replay: the same steps, stamps and twists bit for bit (or it steps aside, for steered drives)
+    # the batch replay of the log file: the same steps, stamps and twists bit for bit as the per-frame replay of
+    # that file (its stamps have the file's µs digits), or it steps aside (steered drives)
+    path = write_log(tmp_path / "log.log", msgs)
     reasons: list[str] = []
-    batch = replay_fast(write_log(tmp_path / "log.log", msgs), p, model, cfg.drive.odometry.integration,
-                        max_speed=cfg.control.max_feedback_speed, explain=reasons.append)
+    batch = replay_fast(path, p, model, cfg.drive.odometry.integration, max_speed=cfg.control.max_feedback_speed,
+                        explain=reasons.append)
     if model.steer_indices:
         assert batch is None and "steered" in reasons[0]
     else:
         assert batch is not None, reasons
-        assert (batch.steps, batch.used, batch.bad) == (per_frame.steps, per_frame.used, per_frame.bad)
-        for c in ("t", "vx", "vy", "wz"):
-            assert np.array_equal(getattr(batch, c), getattr(per_frame, c)), c
-        assert math.hypot(batch.pose.x - per_frame.pose.x, batch.pose.y - per_frame.pose.y) < 1e-9
-        assert abs(batch.pose.theta - per_frame.pose.theta) < 1e-9
+        assert_same_steps(batch, replay_file(path, cfg, p))
 
     # the live bridge: the very same code on the same frames
     pose, seq, bad = asyncio.run(live(CFG / f"{name}.yaml", msgs))
@@ -159,3 +170,37 @@ def test_the_cases_are_what_the_issue_measured():
         assert (first_tach is None) == (from_t is None)
         if first_tach is not None:
             assert first_tach - START == pytest.approx(from_t, abs=1e-3)
+
+
+@pytest.mark.parametrize("case", list(VESC_CASES))
+def test_the_vesc_cases_against_the_simulators_truth(tmp_path, case):
+    # the firmware simulator's plant drives 8 s of changing twist and stops; STATUS_5 from 0 / 0.5 s / never
+    from feedback_logs import simulated_log
+
+    cfg = load_config(CFG / "vesc_differential.yaml")
+    p = compile_protocol(cfg.protocol)
+    model = cfg.drive.model
+    from_t = VESC_CASES[case]
+    tach = {p.database.get_message_by_name(w.messages["position_feedback"]).frame_id for w in p.wheels}
+
+    def keep(i, m, t):
+        return m.arbitration_id not in tach or (from_t is not None and t >= from_t - 1e-9)
+
+    msgs, plant = simulated_log(p, model, keep=keep)
+    res = replay(msgs, p, model, cfg.drive.odometry.integration, max_speed=cfg.control.max_feedback_speed)
+    path = write_log(tmp_path / "sim.log", msgs)
+    batch = replay_fast(path, p, model, cfg.drive.odometry.integration, max_speed=cfg.control.max_feedback_speed)
+    assert res.bad == {} and batch is not None and batch.steps == res.steps == 900
+    assert_same_steps(batch, replay_file(path, cfg, p))
+    # within what the encoders resolve: the tachometer (6 × 7 pole pairs × gear 5 = 210 ticks per wheel turn)
+    # rounds each wheel's angle by ≤ q/2 at either end of its use, ERPM integers the speed by ≤ half a unit
+    link = cfg.protocol.wheels[0]
+    q = TAU / p.wheels[0].counter.ticks_per_wheel_rev
+    erpm = TAU / 60 / (link.gear_ratio * link.pole_pairs)
+    angle = {0.0: q, 0.5: q + 0.5 * erpm * 0.5, None: 0.5 * erpm * 9.0}[from_t]
+    r, d = model.wheels[0].radius, model.wheels[0].l
+    truth = plant.truth_pose
+    heading = r * angle / d  # θ = r (φ_r − φ_l) / (2d), each wheel off by ≤ angle
+    length = 3.5  # m, the path (≥ the 3.04 m between start and end)
+    assert abs(math.remainder(res.pose.theta - truth.theta, TAU)) <= heading
+    assert math.hypot(res.pose.x - truth.x, res.pose.y - truth.y) <= length * heading + r * angle
