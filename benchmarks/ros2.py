@@ -25,7 +25,7 @@ from common import CpuClock, Peer, Reporter
 
 
 def steps(n: int) -> list:
-    from amrbridge.estimator import OdometryStep
+    from amrbridge.feedback import OdometryStep
     from amrbridge.odometry import Pose2D, Twist2D
 
     t0 = time.time()
@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
 
 async def bench(args, n: int) -> int:
     from amrbridge.config import load_config
-    from amrbridge.estimator import WheelState
+    from amrbridge.feedback import WheelState
     from amrbridge.ros2.endpoints import Ros2Endpoints
     from amrbridge.service.publisher import Publisher
     from amrbridge.service.zenoh_io import ZenohEndpoints

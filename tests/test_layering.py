@@ -59,16 +59,19 @@ CANTOOLS_OK = ("amrbridge/can/protocol.py", "amrbridge/can/protocol/compile*.py"
 
 FORBIDDEN = ("zenoh", "can", "canopen", "asyncio", "cantools")
 
-_VIA_CAN_PACKAGE = ("amrbridge.can (the package __init__ re-exports the compiler) → amrbridge.can.protocol → "
-                    "can (python-can) → asyncio; and cantools")
+_VIA_FRAMES = ("amrbridge.can.protocol.frames → can (python-can: can.Message, the frame record the codecs "
+               "return) → asyncio; and cantools (EncodeError)")
 #: module → why it fails today. Strict: an entry for a module that passes fails, and must be removed.
 KNOWN: dict[str, str] = {
-    "amrbridge.can.protocol": "imports python-can itself (`import can`, for can.Message in encode) → can.listener "
-                              "→ asyncio",
-    "amrbridge.can.fastdecode": _VIA_CAN_PACKAGE,
-    "amrbridge.feedback": "amrbridge.feedback.pipeline → " + _VIA_CAN_PACKAGE,
-    "amrbridge.feedback.pipeline": _VIA_CAN_PACKAGE,
-    "amrbridge.service.core": "amrbridge.service.core → " + _VIA_CAN_PACKAGE,
+    # the codecs build python-can's can.Message records (and catch cantools' EncodeError) when they encode
+    "amrbridge.can.protocol.frames": _VIA_FRAMES,
+    "amrbridge.can.protocol.host": "amrbridge.can.protocol.host → " + _VIA_FRAMES,
+    "amrbridge.can.protocol.drive": "amrbridge.can.protocol.drive → " + _VIA_FRAMES,
+    "amrbridge.can.protocol.compiled": "amrbridge.can.protocol.compiled → amrbridge.can.protocol.drive → "
+                                       + _VIA_FRAMES,
+    "amrbridge.can.protocol.compiler": "amrbridge.can.protocol.compiler → amrbridge.can.protocol.compiled → "
+                                       + _VIA_FRAMES,
+    "amrbridge.service.core": "amrbridge.service.core → the protocol codecs → " + _VIA_FRAMES,
 }
 
 # Runs in the fresh interpreter: argv[1] the module, argv[2] the forbidden top-level names (JSON).
@@ -163,13 +166,8 @@ def test_the_spy_sees_a_violation():
 #: file → the private names it imports from another package today (issue-9 refactor). Exact: a new one fails,
 #: and so does an entry that is no longer true.
 KNOWN_PRIVATE_IMPORTS: dict[str, set[str]] = {
-    "amrbridge/replay_fast.py": {"amrbridge.can.fastdecode._J1850", "amrbridge.can.fastdecode._Bits",
-                                 "amrbridge.can.fastdecode._Field", "amrbridge.can.fastdecode._layout",
-                                 "amrbridge.can.fastdecode._needs_check", "amrbridge.can.fastdecode._scaling",
-                                 "amrbridge.can.protocol._CHECKED"},
     "amrbridge/cli/zenoh_client.py": {"amrbridge.transport.zenoh_config._check_key_prefix"},
 }
-
 
 def private_imports(path: Path) -> set[str]:
     """``from pkg.mod import _name`` in ``path`` where ``pkg`` is not the package ``path`` belongs to."""

@@ -278,9 +278,10 @@ def test_run_record_can_feeds_replay(tmp_path, suffix):
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     r = json.loads(out.stdout)
-    # the same frames through the same feedback path: the replay ends where the bridge's odometry did
+    # the same frames through the same feedback plan and step rule: the replay ends where the bridge's odometry
+    # did (the batch executor integrates all steps at once: round-off, not metres)
     assert (r["x"], r["y"], r["theta"]) == pytest.approx((poses[-1]["x"], poses[-1]["y"], poses[-1]["theta"]),
-                                                         abs=1e-9)
+                                                         abs=1e-6)
     assert r["bad"] == {} and r["ignored"] > 0  # setpoints and heartbeats are in the log too
 
 

@@ -9,6 +9,9 @@ floats (little and/or big endian) and bit fields inside a single byte (flags, en
 ``struct.Struct.unpack`` per byte order plus generated arithmetic (~0.3 µs for ENC_FB_n, against ~3 µs for
 ``cantools.Message.decode`` with its C bitstruct). Anything else (multiplexed messages, fields straddling
 bytes, 24-bit integers) falls back to ``cantools.Message.decode``, with the same result and range checks.
+
+Each fast decoder also publishes its :class:`SignalLayout` per signal (where the raw value sits, how it is
+scaled, which range it checks): the batch executor reads whole logs with numpy views from the same layouts.
 """
 
 from __future__ import annotations
@@ -17,18 +20,24 @@ import struct
 import sys
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
-from cantools.database.can.message import Message
-from cantools.database.conversion import BaseConversion, IdentityConversion
+if TYPE_CHECKING:  # cantools is needed to compile a decoder, not to run one
+    from cantools.database.can.message import Message
 
 FLOAT_MAX = sys.float_info.max
 
 __all__ = [
+    "CRC8_SAE_J1850_TABLE",
     "Decoder",
+    "Guard",
     "RangeViolation",
+    "SignalLayout",
     "compile_decoder",
     "crc8_sae_j1850",
+    "crc8_sae_j1850_state",
     "make_crc8_sae_j1850",
+    "signal_layout",
 ]
 
 
@@ -41,9 +50,39 @@ class RangeViolation(ValueError):
 
 
 @dataclass(frozen=True, slots=True)
+class SignalLayout:
+    """Where one signal's raw value sits in the payload and how the decoder makes it physical.
+
+    A byte-aligned field: ``code`` is its struct code (``b B h H i I q Q f d``), ``order`` ``"<"`` or ``">"``
+    (None for a single byte), ``size`` bytes from ``byte``. A bit field inside the single byte ``byte``:
+    ``code`` None, raw = ``(data[byte] >> shift) & (2**length - 1)``, two's complement if ``signed``.
+    Physical value = ``raw * scale + offset`` (unless ``identity``: the raw value as it is). ``bounds`` is the
+    range the decoder checks (cantools' tolerance of scale · 1e-6 included), None when it checks none."""
+
+    name: str
+    byte: int
+    size: int
+    code: str | None
+    order: str | None
+    shift: int
+    length: int
+    signed: bool
+    is_float: bool
+    scale: float  # as cantools' conversion has it (an int for integer scaling)
+    offset: float
+    identity: bool
+    bounds: tuple[float, float] | None
+
+    @property
+    def is_field(self) -> bool:
+        return self.code is not None
+
+
+@dataclass(frozen=True, slots=True)
 class Decoder:
     """``unpack(data) -> tuple`` of physical signal values in ``names`` order (``data`` must be exactly
-    ``length`` bytes). ``fast`` is False for the cantools fallback; ``source`` is the generated code."""
+    ``length`` bytes). ``fast`` is False for the cantools fallback; ``source`` is the generated code;
+    ``layouts`` the :class:`SignalLayout` of each signal (in ``names`` order; None for the fallback)."""
 
     message: str
     names: tuple[str, ...]
@@ -51,6 +90,21 @@ class Decoder:
     unpack: Callable[[bytes], tuple]
     fast: bool
     source: str | None
+    layouts: tuple[SignalLayout, ...] | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Guard:
+    """Checks compiled into the front of a decoder, so a frame is checked and decoded in one call.
+
+    ``length_error(got)`` is raised when the payload is not exactly the message's length; ``crc`` (None: no
+    CRC) is checked against the last byte, ``crc_error(data, computed)`` raised on a mismatch; a checked
+    signal out of its range raises ``range_error(RangeViolation)`` instead of the RangeViolation itself."""
+
+    length_error: Callable[[int], Exception]
+    crc: Callable[[bytes], int] | None
+    crc_error: Callable[[bytes, int], Exception]
+    range_error: Callable[[RangeViolation], Exception]
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -61,29 +115,18 @@ _INT_CODES = {8: "b", 16: "h", 32: "i", 64: "q"}
 _FLOAT_CODES = {32: "f", 64: "d"}
 
 
-@dataclass(frozen=True, slots=True)
-class _Field:
-    """A byte-aligned field unpacked by struct directly."""
-
-    byte: int
-    size: int
-    code: str
-    order: str | None  # "<", ">" or None for single bytes
-
-
-@dataclass(frozen=True, slots=True)
-class _Bits:
-    """A bit field inside the single byte ``byte``: ``(b >> shift) & mask``, sign-extended if signed."""
-
-    byte: int
-    shift: int
-    length: int
-    signed: bool
-
-
-def _layout(signal) -> _Field | _Bits | None:
+def signal_layout(signal: Any, *, checked: bool = False) -> SignalLayout | None:
+    """The layout of a cantools signal, or None when the fast path does not cover it (a field straddling
+    bytes, a 24-bit integer, a 16-bit float). ``checked``: the decoder range-checks it."""
     start, length = signal.start, signal.length
     big = signal.byte_order == "big_endian"
+    conv = _scaling(signal)
+    from cantools.database.conversion import IdentityConversion
+
+    identity = isinstance(conv, IdentityConversion)
+    bounds = _needs_check(signal) if checked else None
+    common = dict(name=signal.name, signed=signal.is_signed, is_float=signal.is_float,
+                  scale=conv.scale, offset=conv.offset, identity=identity, bounds=bounds)
     if signal.is_float:
         code = _FLOAT_CODES.get(length)
         if code is None:
@@ -93,22 +136,25 @@ def _layout(signal) -> _Field | _Bits | None:
         if code is not None and not signal.is_signed:
             code = code.upper()
     if code is not None and start % 8 == (7 if big else 0):
-        return _Field(start // 8, length // 8, code, (">" if big else "<") if length > 8 else None)
+        return SignalLayout(byte=start // 8, size=length // 8, code=code,
+                            order=(">" if big else "<") if length > 8 else None, shift=0, length=length, **common)
     if signal.is_float:
         return None
     lsb = start % 8 - length + 1 if big else start % 8
     if lsb < 0 or lsb + length > 8:
         return None  # straddles a byte boundary
-    return _Bits(start // 8, lsb, length, signal.is_signed)
+    return SignalLayout(byte=start // 8, size=1, code=None, order=None, shift=lsb, length=length, **common)
 
 
-def _scaling(signal) -> BaseConversion:
+def _scaling(signal: Any) -> Any:
     """The conversion cantools applies with ``decode_choices=False`` (value tables ignored)."""
+    from cantools.database.conversion import BaseConversion
+
     return BaseConversion.factory(scale=signal.scale, offset=signal.offset, choices=None,
                                   is_float=signal.is_float)
 
 
-def _needs_check(signal) -> tuple[float, float] | None:
+def _needs_check(signal: Any) -> tuple[float, float] | None:
     """Bounds (with cantools' tolerance of scale * 1e-6) if a decoded value can fall outside the DBC
     range; None when every raw value is inside it (so checking would only cost time)."""
     lo, hi = signal.minimum, signal.maximum
@@ -132,23 +178,23 @@ def _needs_check(signal) -> tuple[float, float] | None:
 # --------------------------------------------------------------------------------------------------------
 
 
-def _generate(message: Message, checked: frozenset[str]) -> tuple[list[str], str] | None:
-    """(struct formats, function source) or None when the fast path does not cover the layout."""
+def _generate(message: Message, checked: frozenset[str]) -> tuple[list[str], str, tuple[SignalLayout, ...]] | None:
+    """(struct formats, function source, layouts) or None when the fast path does not cover the layout."""
     if message.is_multiplexed() or message.is_container:
         return None
     layouts = []
     for signal in message.signals:
-        lay = _layout(signal)
+        lay = signal_layout(signal, checked=signal.name in checked)
         if lay is None:
             return None
         layouts.append(lay)
     # one struct per byte order in use; single bytes and bit-field bytes go with the first (primary) one
-    orders = [lay.order for lay in layouts if isinstance(lay, _Field) and lay.order]
+    orders = [lay.order for lay in layouts if lay.is_field and lay.order]
     primary = orders[0] if orders else "<"
     items: dict[str, dict[int, str]] = {primary: {}}  # prefix -> {first byte: struct code}
     sizes: dict[int, int] = {}
     for lay in layouts:
-        if isinstance(lay, _Field):
+        if lay.is_field:
             items.setdefault(lay.order or primary, {})[lay.byte] = lay.code
             sizes[lay.byte] = lay.size
         else:
@@ -174,46 +220,78 @@ def _generate(message: Message, checked: frozenset[str]) -> tuple[list[str], str
 
     body = list(unpack_lines)
     outs = []
-    for i, (signal, lay) in enumerate(zip(message.signals, layouts, strict=True)):
+    for i, lay in enumerate(layouts):
         raw = var_of[lay.byte]
-        if isinstance(lay, _Bits):
+        if not lay.is_field:
             mask = (1 << lay.length) - 1
             raw = f"({raw} >> {lay.shift}) & {mask}" if lay.shift else f"{raw} & {mask}"
             if lay.signed:
                 sign = 1 << (lay.length - 1)
                 raw = f"(({raw}) ^ {sign}) - {sign}"
-        conv = _scaling(signal)
-        expr = raw if isinstance(conv, IdentityConversion) else f"({raw}) * {conv.scale!r} + {conv.offset!r}"
+        expr = raw if lay.identity else f"({raw}) * {lay.scale!r} + {lay.offset!r}"
         body.append(f"    v{i} = {expr}")
-        if signal.name in checked and (bounds := _needs_check(signal)) is not None:
-            lo, hi = bounds
+        if lay.bounds is not None:
+            lo, hi = lay.bounds
             body.append(f"    if not ({lo!r} <= v{i} <= {hi!r}):")
             body.append(f"        raise _violation({i}, v{i})")
         outs.append(f"v{i}")
     ret = f"({', '.join(outs)}{',' if len(outs) == 1 else ''})"
     source = "def _decode(data):\n" + "\n".join(body + [f"    return {ret}"]) + "\n"
-    return formats, source
+    return formats, source, tuple(layouts)
 
 
-def compile_decoder(message: Message, *, checked: Iterable[str] = ()) -> Decoder:
+def compile_decoder(message: Message, *, checked: Iterable[str] = (), guard: Guard | None = None) -> Decoder:
     """Build the decoder of ``message``. Signals named in ``checked`` raise :class:`RangeViolation` when
-    they decode outside their DBC range, or (floats) to NaN/inf."""
+    they decode outside their DBC range, or (floats) to NaN/inf. With a ``guard`` the decoder also checks
+    the payload length and CRC first, and raises the guard's errors (see :class:`Guard`)."""
     checked = frozenset(checked)
     names = tuple(s.name for s in message.signals)
     signals = message.signals
 
-    def violation(index: int, value: float) -> RangeViolation:
+    def violation(index: int, value: float) -> Exception:
         s = signals[index]
-        return RangeViolation(s.name, value, s.minimum, s.maximum)
+        exc = RangeViolation(s.name, value, s.minimum, s.maximum)
+        return exc if guard is None else guard.range_error(exc)
 
     generated = _generate(message, checked)
     if generated is not None:
-        formats, source = generated
+        formats, source, layouts = generated
         namespace: dict = {f"_unpack{k}": struct.Struct(fmt).unpack for k, fmt in enumerate(formats)}
         namespace["_violation"] = violation
+        if guard is not None:
+            source = _guarded(source, message.length, guard, namespace)
         exec(compile(source, f"<fastdecode {message.name}>", "exec"), namespace)  # noqa: S102
-        return Decoder(message.name, names, message.length, namespace["_decode"], True, source)
-    return Decoder(message.name, names, message.length, _fallback(message, checked), False, None)
+        return Decoder(message.name, names, message.length, namespace["_decode"], True, source, layouts)
+    unpack = _fallback(message, checked)
+    return Decoder(message.name, names, message.length, unpack if guard is None else _guard_fallback(unpack,
+                   message.length, guard), False, None)
+
+
+def _guarded(source: str, length: int, guard: Guard, namespace: dict) -> str:
+    """The generated decoder with the guard's length and CRC checks in front."""
+    namespace["_length_error"], namespace["_crc_error"] = guard.length_error, guard.crc_error
+    lines = [f"    if len(data) != {length}:", "        raise _length_error(len(data))"]
+    if guard.crc is not None:
+        namespace["_crc"] = guard.crc
+        lines += ["    c = _crc(data)", f"    if c != data[{length - 1}]:", "        raise _crc_error(data, c)"]
+    head, body = source.split("\n", 1)
+    return head + "\n" + "\n".join(lines) + "\n" + body
+
+
+def _guard_fallback(unpack: Callable[[bytes], tuple], length: int, guard: Guard) -> Callable[[bytes], tuple]:
+    crc, length_error, crc_error, range_error = guard.crc, guard.length_error, guard.crc_error, guard.range_error
+
+    def checked(data: bytes) -> tuple:
+        if len(data) != length:
+            raise length_error(len(data))
+        if crc is not None and (c := crc(data)) != data[length - 1]:
+            raise crc_error(data, c)
+        try:
+            return unpack(data)
+        except RangeViolation as exc:
+            raise range_error(exc) from None
+
+    return checked
 
 
 def _fallback(message: Message, checked: frozenset[str]) -> Callable[[bytes], tuple]:
@@ -250,6 +328,17 @@ def _table(poly: int) -> tuple[int, ...]:
 
 
 _J1850 = _table(0x1D)
+#: The CRC-8/SAE-J1850 byte table (``state = TABLE[state ^ byte]``), e.g. for a batch CRC over many frames.
+CRC8_SAE_J1850_TABLE = _J1850
+
+
+def crc8_sae_j1850_state(prefix: bytes) -> int:
+    """The CRC register after ``prefix`` (from init 0xFF, before the final xor): the start value of
+    :func:`make_crc8_sae_j1850`'s CRC over the payload."""
+    state = 0xFF
+    for b in prefix:
+        state = _J1850[state ^ b]
+    return state
 
 
 def crc8_sae_j1850(data: bytes) -> int:

@@ -34,7 +34,7 @@ from amrbridge.can.bus import FrameReader, open_bus_from_section, send
 from amrbridge.can.protocol import Protocol, compile_protocol
 from amrbridge.config import Config
 from amrbridge.errors import LinkError
-from amrbridge.estimator import Estimator, OdometryStep
+from amrbridge.feedback import Estimator, OdometryStep
 from amrbridge.safety import SlipFlag
 from amrbridge.service.core import BridgeCore
 from amrbridge.service.handoff import LatestSlot, to_loop

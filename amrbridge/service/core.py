@@ -36,8 +36,7 @@ import numpy as np
 from amrbridge import messages
 from amrbridge.can.protocol import EXT_FLAG, FrameError, Protocol
 from amrbridge.config import Config
-from amrbridge.estimator import ImplausibleFeedback, OdometryStep
-from amrbridge.feedback import FeedbackPipeline
+from amrbridge.feedback import FeedbackPipeline, ImplausibleFeedback, OdometryStep
 from amrbridge.kinematics.wheels import WheelType
 from amrbridge.safety import Action, Refused, SlipFlag, StopLatch, TrackingCheck, redundancy, residual_check
 from amrbridge.service.command_path import CommandPath

@@ -12,7 +12,7 @@ from typing import Any
 
 from amrbridge import messages
 from amrbridge.config import ControlSection
-from amrbridge.estimator import OdometryStep
+from amrbridge.feedback import OdometryStep
 
 
 class Publisher:
