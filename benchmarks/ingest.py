@@ -503,9 +503,11 @@ def core_measure(names: list[str], args) -> None:
         frames = common.flatten(FeedbackSource(cfg, rate=1000.0).sets(args.core_sets))
         batches = common.batches(frames, args.batch)
         bridge = Bridge(cfg)
+        # the baseline tree (bd82035) keeps its pipeline on the bridge, this one on the bridge's core
+        feedback = bridge.core.feedback if hasattr(bridge, "core") else bridge.feedback
         us = []
         for r in range(args.core_reps + 1):
-            bridge.core.feedback.rebaseline()
+            feedback.rebaseline()
             gc.collect()
             t = time.thread_time()
             for b in batches:

@@ -176,9 +176,12 @@ async def test_keys_tokens_attachments_and_cdr_as_a_ros_node_sees_them():
     (tr,) = tf[-1].transforms
     assert (tr.header.frame_id, tr.child_frame_id) == ("odom", "base_link")
     assert (tr.transform.translation.x, tr.transform.translation.y) == pytest.approx((pose.x, pose.y), abs=1e-9)
-    assert tr.header.stamp == last.header.stamp
+    # each step puts odom, tf, joint_states in turn; the peer may close between two of them, so the last tf and
+    # joint_states are matched with the odometry of the same step by stamp
+    stamps = {(o.header.stamp.sec, o.header.stamp.nanosec) for o in odom}
+    assert (tr.header.stamp.sec, tr.header.stamp.nanosec) in stamps
     j = js[-1]
-    assert j.name == ["left_wheel_joint", "right_wheel_joint"] and j.header.stamp == last.header.stamp
+    assert j.name == ["left_wheel_joint", "right_wheel_joint"] and (j.header.stamp.sec, j.header.stamp.nanosec) in stamps
     # differential drive from rest: θ = r / b · (φ_right − φ_left), path length = r · (φ_left + φ_right) / 2
     r, b = 0.1, 0.5
     assert r / b * (j.position[1] - j.position[0]) == pytest.approx(pose.theta, abs=1e-6)
