@@ -181,7 +181,8 @@ async def test_keys_tokens_attachments_and_cdr_as_a_ros_node_sees_them():
     stamps = {(o.header.stamp.sec, o.header.stamp.nanosec) for o in odom}
     assert (tr.header.stamp.sec, tr.header.stamp.nanosec) in stamps
     j = js[-1]
-    assert j.name == ["left_wheel_joint", "right_wheel_joint"] and (j.header.stamp.sec, j.header.stamp.nanosec) in stamps
+    assert j.name == ["left_wheel_joint", "right_wheel_joint"]
+    assert (j.header.stamp.sec, j.header.stamp.nanosec) in stamps
     # differential drive from rest: θ = r / b · (φ_right − φ_left), path length = r · (φ_left + φ_right) / 2
     r, b = 0.1, 0.5
     assert r / b * (j.position[1] - j.position[0]) == pytest.approx(pose.theta, abs=1e-6)
