@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import gzip
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -102,7 +103,7 @@ def parse(data: bytes) -> Frames:
     width = data.find(b"\n")
     if width > 0 and len(a) % (width + 1) == 0 and np.all(a[width::width + 1] == 10):
         # the common case (candump -L, one channel, one DLC): the file is a matrix, no copy
-        groups = [(_Rows(a, width + 1, len(a) // (width + 1), width), None)]
+        groups: Sequence[tuple[_Rows, np.ndarray | None]] = [(_Rows(a, width + 1, len(a) // (width + 1), width), None)]
         n = groups[0][0].n
     else:
         groups, n = _line_groups(data, a)

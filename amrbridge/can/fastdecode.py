@@ -20,7 +20,7 @@ import struct
 import sys
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 if TYPE_CHECKING:  # cantools is needed to compile a decoder, not to run one
     from cantools.database.can.message import Message
@@ -87,7 +87,7 @@ class Decoder:
     message: str
     names: tuple[str, ...]
     length: int
-    unpack: Callable[[bytes], tuple]
+    unpack: Callable[[bytes | bytearray], tuple]
     fast: bool
     source: str | None
     layouts: tuple[SignalLayout, ...] | None = None
@@ -102,8 +102,8 @@ class Guard:
     signal out of its range raises ``range_error(RangeViolation)`` instead of the RangeViolation itself."""
 
     length_error: Callable[[int], Exception]
-    crc: Callable[[bytes], int] | None
-    crc_error: Callable[[bytes, int], Exception]
+    crc: Callable[[bytes | bytearray], int] | None
+    crc_error: Callable[[bytes | bytearray, int], Exception]
     range_error: Callable[[RangeViolation], Exception]
 
 
@@ -194,7 +194,7 @@ def _generate(message: Message, checked: frozenset[str]) -> tuple[list[str], str
     items: dict[str, dict[int, str]] = {primary: {}}  # prefix -> {first byte: struct code}
     sizes: dict[int, int] = {}
     for lay in layouts:
-        if lay.is_field:
+        if lay.code is not None:  # lay.is_field
             items.setdefault(lay.order or primary, {})[lay.byte] = lay.code
             sizes[lay.byte] = lay.size
         else:
@@ -278,10 +278,11 @@ def _guarded(source: str, length: int, guard: Guard, namespace: dict) -> str:
     return head + "\n" + "\n".join(lines) + "\n" + body
 
 
-def _guard_fallback(unpack: Callable[[bytes], tuple], length: int, guard: Guard) -> Callable[[bytes], tuple]:
+def _guard_fallback(unpack: Callable[[bytes | bytearray], tuple], length: int,
+                    guard: Guard) -> Callable[[bytes | bytearray], tuple]:
     crc, length_error, crc_error, range_error = guard.crc, guard.length_error, guard.crc_error, guard.range_error
 
-    def checked(data: bytes) -> tuple:
+    def checked(data: bytes | bytearray) -> tuple:
         if len(data) != length:
             raise length_error(len(data))
         if crc is not None and (c := crc(data)) != data[length - 1]:
@@ -294,14 +295,15 @@ def _guard_fallback(unpack: Callable[[bytes], tuple], length: int, guard: Guard)
     return checked
 
 
-def _fallback(message: Message, checked: frozenset[str]) -> Callable[[bytes], tuple]:
+def _fallback(message: Message, checked: frozenset[str]) -> Callable[[bytes | bytearray], tuple]:
     names = tuple(s.name for s in message.signals)
     checks = [(s.name, b) for s in message.signals if s.name in checked and (b := _needs_check(s))]
     by_name = {s.name: s for s in message.signals}
     decode = message.decode
 
-    def unpack(data: bytes) -> tuple:
-        values = decode(bytes(data), decode_choices=False, allow_excess=False)
+    def unpack(data: bytes | bytearray) -> tuple:
+        # a plain (not container) message without choices decodes to {signal: int | float}
+        values = cast("dict[str, float]", decode(bytes(data), decode_choices=False, allow_excess=False))
         for name, (lo, hi) in checks:
             v = values.get(name)
             if v is not None and not lo <= v <= hi:
@@ -341,7 +343,7 @@ def crc8_sae_j1850_state(prefix: bytes) -> int:
     return state
 
 
-def crc8_sae_j1850(data: bytes) -> int:
+def crc8_sae_j1850(data: bytes | bytearray) -> int:
     """CRC-8/SAE-J1850 of ``data`` (reference implementation, not for the hot path)."""
     crc = 0xFF
     for b in data:
@@ -349,7 +351,7 @@ def crc8_sae_j1850(data: bytes) -> int:
     return crc ^ 0xFF
 
 
-def make_crc8_sae_j1850(prefix: bytes, count: int) -> Callable[[bytes], int]:
+def make_crc8_sae_j1850(prefix: bytes, count: int) -> Callable[[bytes | bytearray], int]:
     """``f(data) == crc8_sae_j1850(prefix + data[:count])``, unrolled, with the prefix pre-folded.
 
     The amr_drive profile puts the frame id (the "data id") in ``prefix``, so a frame replayed on another
@@ -360,6 +362,6 @@ def make_crc8_sae_j1850(prefix: bytes, count: int) -> Callable[[bytes], int]:
     expr = str(state)
     for i in range(count):
         expr = f"_t[{expr} ^ d[{i}]]"
-    namespace = {"_t": _J1850}
+    namespace: dict[str, Any] = {"_t": _J1850}
     exec(compile(f"def _crc(d):\n    return {expr} ^ 255\n", "<crc8>", "exec"), namespace)  # noqa: S102
     return namespace["_crc"]

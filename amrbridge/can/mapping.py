@@ -20,6 +20,7 @@ import re
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 from amrbridge import resources
 from amrbridge.can.profiles import PROFILES as _PROFILES
@@ -83,7 +84,7 @@ def protocol_spec(section: ProtocolSection, model: DriveModel, base_dir: Path | 
             raise Invalid(f"required for profile {section.profile}", path=f"wheels.{name}.node_id")
         if link.steering and name not in steerable:
             raise Invalid(f"wheel '{name}' is not steerable in the drive", path=f"wheels.{name}.steering")
-        changes: dict[str, object] = {}
+        changes: dict[str, Any] = {}
         if link.steering is None:
             changes["steering"] = name in steerable
         if section.profile == "amr_drive" and link.ticks_per_rev is None:
@@ -93,11 +94,11 @@ def protocol_spec(section: ProtocolSection, model: DriveModel, base_dir: Path | 
         return ProtocolSpec(profile=section.profile, dbc=dbc,
                             wheels=tuple(ordered))
     except Invalid as exc:  # ProtocolSpec names wheels by index; the YAML by name
-        if section.wheels is None and exc.path and exc.path.endswith(".node_id"):
-            ids = _PROFILES[section.profile].node_ids
+        if section.wheels is None and exc.path and exc.path.endswith(".node_id") and (
+                ids := _PROFILES[section.profile].node_ids) is not None:
             raise Invalid(f"the default node ids do not fit: {len(ordered)} wheels, profile {section.profile} has "
                           f"node ids {ids.start}..{ids.stop - 1}; map the wheels in protocol.wheels",
                           path="wheels") from None
         m = _INDEX.match(exc.path or "")
-        path = exc.path if m is None else f"wheels.{model.wheel_names[int(m.group(1))]}{exc.path[m.end():]}"
+        path = exc.path if m is None else f"wheels.{model.wheel_names[int(m.group(1))]}{m.string[m.end():]}"
         raise Invalid(exc.reason, path=path) from None

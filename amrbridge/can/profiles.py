@@ -304,7 +304,7 @@ class ProtocolSpec:
         profile = PROFILES[self.profile]
         merged: dict[str, str] = {}
         if profile.defaults is not None and link.node_id is not None:
-            merged = profile.defaults(link.node_id, link.steering)
+            merged = profile.defaults(link.node_id, bool(link.steering))
         merged.update(link.messages or {})
         return merged
 

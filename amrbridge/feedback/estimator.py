@@ -64,7 +64,7 @@ __all__ = ["HISTORY", "Estimator", "FrameHandler", "OdometryStep", "WheelState"]
 HISTORY = 64
 
 #: ``handle(data, stamp, now) -> OdometryStep | None``: one received frame of one receive id.
-FrameHandler = Callable[[bytes, float, float], "OdometryStep | None"]
+FrameHandler = Callable[[bytes | bytearray, float, float], "OdometryStep | None"]
 
 
 @dataclass(slots=True)
@@ -222,7 +222,7 @@ class Estimator:
         bound = 2.0 * max_speed
         est, step, baseline = self, self._step, self._baseline
 
-        def handle(data: bytes, stamp: float, now: float) -> OdometryStep | None:
+        def handle(data: bytes | bytearray, stamp: float, now: float) -> OdometryStep | None:
             v = decode(data)  # DLC, CRC, ranges
             if follow is not None:
                 follow(v[i_cnt])  # rolling counter
@@ -317,7 +317,7 @@ class Estimator:
             e.wheel
         on_steering = self.on_steering
 
-        def handle(data: bytes, stamp: float, now: float) -> None:
+        def handle(data: bytes | bytearray, stamp: float, now: float) -> None:
             v = decode(data)
             if follow is not None:
                 follow(v[i_cnt])

@@ -53,7 +53,7 @@ class FeedbackPipeline:
                 handlers[e.key] = self._heartbeat_handler(e)
         self._handlers: dict[int, FrameHandler] = handlers
 
-    def on_frame(self, key: int, data: bytes, stamp: float, now: float) -> OdometryStep | None:
+    def on_frame(self, key: int, data: bytes | bytearray, stamp: float, now: float) -> OdometryStep | None:
         """One received data frame. ``key`` is the arbitration id, ``| EXT_FLAG`` for a 29-bit id."""
         handle = self._handlers.get(key)
         if handle is None:
@@ -70,11 +70,11 @@ class FeedbackPipeline:
         self.estimator.rebaseline()
         self.checker.reset()
 
-    def _heartbeat_handler(self, e: RxPlan) -> Callable[[bytes, float, float], None]:
+    def _heartbeat_handler(self, e: RxPlan) -> Callable[[bytes | bytearray, float, float], None]:
         decode, i_cnt, wheel, last_hb = e.layout.unpack, e.layout.counter, e.wheel, self.last_hb
         follow = self.checker.follower(e.source) if i_cnt >= 0 else None
 
-        def handle(data: bytes, stamp: float, now: float) -> None:
+        def handle(data: bytes | bytearray, stamp: float, now: float) -> None:
             v = decode(data)  # DLC, CRC, ranges
             if follow is not None:
                 follow(v[i_cnt])

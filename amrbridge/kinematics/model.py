@@ -174,7 +174,7 @@ class DriveModel:
     _fixed_rows: tuple[tuple[int, int], ...] = field(init=False, repr=False)
     _fixed_rank: int = field(init=False, repr=False)
     _fk_gain: tuple[tuple[float, ...], ...] | None = field(init=False, repr=False)
-    _fk_res: tuple[tuple[float, ...], ...] | None = field(init=False, repr=False)
+    _fk_res: tuple[tuple[float, ...], ...] = field(init=False, repr=False)  # () unless fixed geometry
     _scale: np.ndarray = field(init=False, repr=False)
     _branches: tuple[tuple[np.ndarray, np.ndarray], ...] = field(init=False, repr=False)
     _flip_sets: tuple[tuple[tuple[int, ...], bool], ...] = field(init=False, repr=False)
@@ -228,11 +228,12 @@ class DriveModel:
             set_(self, "_fixed_rows", ())
             set_(self, "_fixed_rank", 0)
             set_(self, "_fk_gain", None)
-            set_(self, "_fk_res", None)
+            set_(self, "_fk_res", ())
         else:
             a, owners = self._stack(np.zeros(0))
             set_(self, "_fixed_a", a)
-            set_(self, "_fixed_pinv", self._pinv(a))
+            pinv = self._pinv(a)
+            set_(self, "_fixed_pinv", pinv)
             set_(self, "_fixed_rows", owners)
             set_(self, "_fixed_rank", _rank(a * self._scale))
             # twist = K·ψ̇ and residual = ‖M·ψ̇‖ with K = P·B, M = (A·P − I)·B, B mapping wheel speeds to the
@@ -241,13 +242,12 @@ class DriveModel:
             for r, (i, kind) in enumerate(owners):
                 if kind == 0:
                     b_map[r, i] = rolling_gain(self.wheels[i])
-            pinv = self._fixed_pinv
             k_mat = pinv @ b_map
             m_mat = (a @ pinv - np.eye(len(owners))) @ b_map
             m_mat[np.abs(m_mat) < 1e-12] = 0.0
-            rows = tuple(tuple(float(v) for v in row) for row in m_mat if np.any(row))
+            res_rows = tuple(tuple(float(v) for v in row) for row in m_mat if np.any(row))
             set_(self, "_fk_gain", tuple(tuple(float(v) for v in row) for row in k_mat))
-            set_(self, "_fk_res", rows)
+            set_(self, "_fk_res", res_rows)
 
     def _pinv(self, a: np.ndarray) -> np.ndarray:
         """Least-squares, least-norm solver of ``a·ξ̇ = b`` in the scaled unknowns (module docstring)."""
@@ -314,9 +314,10 @@ class DriveModel:
 
     # ------------------------------------------------------------------ forward
 
-    def forward(self, wheel_speeds: Sequence[float] | np.ndarray, steering: Sequence[float] | None = None,
-                weights: Sequence[float] | None = None,
-                castor_angles: Sequence[float] | None = None) -> ForwardResult:
+    def forward(self, wheel_speeds: Sequence[float] | np.ndarray,
+                steering: Sequence[float] | np.ndarray | None = None,
+                weights: Sequence[float] | np.ndarray | None = None,
+                castor_angles: Sequence[float] | np.ndarray | None = None) -> ForwardResult:
         """Body twist from wheel speeds ψ̇ [rad/s] (one per wheel; unmeasured wheels are ignored) and the
         measured headings of the steerable wheels [rad]. ``weights`` (one per wheel, ≥ 0) down-weights
         wheels, e.g. one flagged as slipping. ``castor_angles`` (β of each castor) lets measured castors
@@ -394,8 +395,8 @@ class DriveModel:
 
     # ------------------------------------------------------------------ inverse
 
-    def inverse(self, twist: Sequence[float] | np.ndarray, steering: Sequence[float] | None = None,
-                castor_angles: Sequence[float] | None = None, *,
+    def inverse(self, twist: Sequence[float] | np.ndarray, steering: Sequence[float] | np.ndarray | None = None,
+                castor_angles: Sequence[float] | np.ndarray | None = None, *,
                 limits: HeadingRange | None = None) -> InverseResult:
         """Wheel speeds, steering headings and castor rates for a body twist (vx, vy, wz).
 

@@ -30,7 +30,7 @@ class Protocol(HostCodec, DriveCodec):
     rx_messages: tuple[RxMessage, ...] = field(repr=False)
     tx_ids: tuple[CanId, ...] = field(repr=False)
     rx_layouts: tuple[RxLayout, ...] = field(repr=False)
-    _rx: Mapping[int, Callable[[bytes, float], Feedback]] = field(repr=False)
+    _rx: Mapping[int, Callable[[bytes | bytearray, float], Feedback]] = field(repr=False)
     _plans: tuple[WheelPlan, ...] = field(repr=False)
     _estop: tuple[Frame, ...] = field(repr=False)
     _host_heartbeat: tuple[tuple[Frame, str | None], ...] = field(repr=False)

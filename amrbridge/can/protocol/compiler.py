@@ -12,6 +12,7 @@ Encoding never clips or wraps a physical value: NaN, inf and values outside the 
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 from types import MappingProxyType
 from typing import Any
 
@@ -68,7 +69,7 @@ class _Compiler:
         self.tx_owner: dict[str, tuple[str, str]] = {}  # message -> (wheel path, key)
         self.rx_plans: list[RxRoles] = []
         self.rx_meta: list[RxMessage] = []
-        self.handlers: dict[int, Callable[[bytes, float], Feedback]] = {}
+        self.handlers: dict[int, Callable[[bytes | bytearray, float], Feedback]] = {}
         self.layouts: list[RxLayout] = []
         self.commands: dict[str, dict[str, Any]] = {}  # message -> command plan parts
         self.estop: dict[str, Frame] = {}
@@ -182,7 +183,7 @@ class _Compiler:
                 continue
             if sigkey not in sigs:
                 raise self.fail(where(key), f"needs messages.{sigkey}")
-            values[key] = _choice(sigs[sigkey][1], merged[key], lambda m, k=key: self.fail(where(k), m))
+            values[key] = _choice(sigs[sigkey][1], merged[key], partial(self.fail, where(key)))
 
         # what every wheel needs
         if "feedback" not in msgs:
@@ -296,11 +297,11 @@ class _Compiler:
                 # the firmware side checks every signal of what it receives
                 tx[msg.name] = self.frame(msg, {s.name for s in msg.signals}, counter, crc)
             parts = self.commands.setdefault(msg.name, {"kind": None, "wheel": i, "roles": {}})
-            kind = {"setpoint": CommandKind.SETPOINT, "steering_setpoint": CommandKind.SETPOINT,
-                    "enable": CommandKind.ENABLE, "estop": CommandKind.ESTOP,
-                    "host_heartbeat": CommandKind.HOST_HEARTBEAT}[key]
-            if parts["kind"] is None or kind < parts["kind"]:
-                parts["kind"] = kind
+            cmd_kind = {"setpoint": CommandKind.SETPOINT, "steering_setpoint": CommandKind.SETPOINT,
+                        "enable": CommandKind.ENABLE, "estop": CommandKind.ESTOP,
+                        "host_heartbeat": CommandKind.HOST_HEARTBEAT}[key]
+            if parts["kind"] is None or cmd_kind < parts["kind"]:
+                parts["kind"] = cmd_kind
             if owner is not None and owner[0] != wpath:
                 parts["wheel"] = None  # a broadcast frame shared by several wheels
             parts["roles"].update(roles_in(msg, _CMD_SIGNAL_KEYS))
@@ -317,13 +318,13 @@ class _Compiler:
         sp = tx[msgs["setpoint"].name]
         steer_msg = sigs["setpoint_steering"][0] if "setpoint_steering" in sigs else None
         separate = steer_msg is not None and steer_msg.name != sp.message.name
-        plan = WheelPlan(
+        wheel_plan = WheelPlan(
             setpoint=sp,
             velocity=Role(sigs["setpoint_velocity"][1].name, factors["setpoint_velocity"]),
             mode=sigs["setpoint_mode"][1].name if "setpoint_mode" in sigs else None,
             mode_velocity=values.get("setpoint_mode_velocity"),
             mode_steer=values.get("setpoint_mode_steer"),
-            steer_frame=tx[steer_msg.name] if separate else None,
+            steer_frame=tx[steer_msg.name] if steer_msg is not None and separate else None,
             steer=(Role(sigs["setpoint_steering"][1].name, factors["setpoint_steering"])
                    if steer_msg else None),
             enable=tx[msgs["enable"].name] if "enable" in msgs else None,
@@ -333,9 +334,9 @@ class _Compiler:
             rx=tuple(rx_plans),
             counter=counter_spec,
         )
-        info = WheelProtocol(i, link.wheel, link.node_id, link.steering, link.gear_ratio, link.invert,
+        info = WheelProtocol(i, link.wheel, link.node_id, bool(link.steering), link.gear_ratio, link.invert,
                              counter_spec, MappingProxyType(merged))
-        return info, plan
+        return info, wheel_plan
 
 
 def _signal(message: Any, name: str) -> Any:

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 from amrbridge.can.protocol.records import Feedback, FrameError
 
 if TYPE_CHECKING:
-    from amrbridge.can.protocol.compiled import Protocol
+    from amrbridge.can.protocol.host import HostCodec
 
 __all__ = ["CounterChecker"]
 
@@ -22,7 +22,7 @@ class CounterChecker:
 
     __slots__ = ("_allowed", "_followers", "_last", "_modulus", "_rx")
 
-    def __init__(self, protocol: Protocol, *, allowed_skips: int = 0) -> None:
+    def __init__(self, protocol: HostCodec, *, allowed_skips: int = 0) -> None:
         self._rx = protocol.rx_messages
         self._modulus = [m.counter_modulus for m in self._rx]
         self._last: list[int | None] = [None] * len(self._rx)
@@ -32,7 +32,9 @@ class CounterChecker:
     def check(self, fb: Feedback) -> Feedback:
         """``fb`` if its rolling counter follows the last one of its message (or it has none)."""
         if fb.counter is not None:
-            self._followers[fb.source](fb.counter)
+            follow = self._followers[fb.source]
+            assert follow is not None  # a frame decodes a counter only when its message has one
+            follow(fb.counter)
         return fb
 
     def follower(self, source: int) -> Callable[[int], None]:
@@ -53,6 +55,7 @@ class CounterChecker:
     def error(self, source: int, last: int, counter: int) -> FrameError:
         """The FrameError("counter") of rx message ``source`` seeing ``counter`` after ``last``."""
         rx, mod = self._rx[source], self._modulus[source]
+        assert mod is not None  # only a message with a rolling counter has one to report
         return FrameError(FrameError.COUNTER,
                           f"{rx.can_id} {rx.name}: rolling counter {last} -> {counter}, expected {(last + 1) % mod}",
                           arbitration_id=rx.can_id.arbitration_id, is_extended_id=rx.can_id.is_extended_id,

@@ -3,13 +3,24 @@ feedback. :class:`DriveCodec` is a mixin of :class:`~amrbridge.can.protocol.comp
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 from amrbridge.can.protocol.frames import can_filters, flag_values, state_value
-from amrbridge.can.protocol.records import EXT_FLAG, CanId, CommandKind, FeedbackKind, FrameError, HostCommand
+from amrbridge.can.protocol.records import (
+    EXT_FLAG,
+    CanId,
+    CommandKind,
+    FeedbackKind,
+    FrameError,
+    HostCommand,
+    WheelProtocol,
+)
 
 if TYPE_CHECKING:
     import can
+
+    from amrbridge.can.protocol.frames import CommandPlan, Frame, WheelPlan
 
 __all__ = ["DriveCodec"]
 
@@ -19,6 +30,13 @@ class DriveCodec:
     :meth:`encode_steering_feedback`, :meth:`encode_drive_heartbeat`, :attr:`firmware_rx_ids`."""
 
     __slots__ = ()
+
+    if TYPE_CHECKING:  # the tables it reads: fields of the Protocol dataclass it is mixed into
+        wheels: tuple[WheelProtocol, ...]
+        tx_ids: tuple[CanId, ...]
+        _plans: tuple[WheelPlan, ...]
+        _estop: tuple[Frame, ...]
+        _commands: Mapping[int, CommandPlan]
 
     @property
     def firmware_rx_ids(self) -> tuple[CanId, ...]:
@@ -73,6 +91,7 @@ class DriveCodec:
             raise FrameError(FrameError.UNSUPPORTED, f"{CanId(msg.arbitration_id, msg.is_extended_id)}: "
                              f"{cmd.kind.name} is not a setpoint", arbitration_id=msg.arbitration_id,
                              is_extended_id=msg.is_extended_id)
+        assert cmd.wheel is not None  # the compiler lets no two wheels share a setpoint frame
         return cmd.wheel, cmd.speed_rad_s, cmd.steering_rad
 
     def encode_feedback(self, wheel_index: int, position_rad: float, velocity_rad_s: float, *,

@@ -27,7 +27,7 @@ class Frame:
     base: Mapping[str, float]
     counter: str | None
     counter_modulus: int | None
-    crc: Callable[[bytes], int] | None
+    crc: Callable[[bytes | bytearray], int] | None
     crc_init: int | None
     decoder: Decoder
     float32: frozenset[str]
@@ -39,7 +39,7 @@ class Frame:
     def error(self, reason: str, what: str, signal: str | None = None) -> FrameError:
         return frame_error(self.can_id, self.message.name, reason, what, signal)
 
-    def check_payload(self, data: bytes) -> tuple:
+    def check_payload(self, data: bytes | bytearray) -> tuple:
         """DLC, CRC and range checks, then the decoded physical values (the decoder is guarded)."""
         return self.decoder.unpack(data)
 
@@ -51,6 +51,7 @@ class Frame:
                 raise self.error(FrameError.RANGE, f"signal '{name}' = {value!r} overflows float32", name)
         signals = {**self.base, **values}
         if self.counter is not None:
+            assert self.counter_modulus is not None  # the compiler sets both or neither
             signals[self.counter] = counter % self.counter_modulus
         try:
             data = bytearray(self.message.encode(signals, scaling=True, strict=True))
@@ -116,7 +117,7 @@ def frame_error(cid: CanId, name: str, reason: str, what: str, signal: str | Non
                       is_extended_id=cid.is_extended_id, frame=name, signal=signal)
 
 
-def frame_guard(cid: CanId, name: str, length: int, crc: Callable[[bytes], int] | None) -> Guard:
+def frame_guard(cid: CanId, name: str, length: int, crc: Callable[[bytes | bytearray], int] | None) -> Guard:
     """What a received or sent frame is checked for before it is decoded: DLC, CRC, signal ranges."""
     return Guard(
         length_error=lambda got: frame_error(cid, name, FrameError.BAD_DLC, f"expected {length} data bytes, got {got}"),

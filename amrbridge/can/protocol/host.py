@@ -6,16 +6,18 @@ compiler froze into it and never changes them.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
 from amrbridge.can.protocol.counters import CounterChecker
 from amrbridge.can.protocol.frames import can_filters, state_value
 from amrbridge.can.protocol.layouts import RxLayout
-from amrbridge.can.protocol.records import EXT_FLAG, CanId, Feedback, FrameError
+from amrbridge.can.protocol.records import EXT_FLAG, CanId, Feedback, FrameError, RxMessage, WheelProtocol
 
 if TYPE_CHECKING:
     import can
+
+    from amrbridge.can.protocol.frames import Frame, WheelPlan
 
 __all__ = ["HostCodec", "feedback_decoder"]
 
@@ -26,6 +28,14 @@ class HostCodec:
 
     __slots__ = ()
 
+    if TYPE_CHECKING:  # the tables it reads: fields of the Protocol dataclass it is mixed into
+        wheels: tuple[WheelProtocol, ...]
+        rx_messages: tuple[RxMessage, ...]
+        _rx: Mapping[int, Callable[[bytes | bytearray, float], Feedback]]
+        _plans: tuple[WheelPlan, ...]
+        _estop: tuple[Frame, ...]
+        _host_heartbeat: tuple[tuple[Frame, str | None], ...]
+
     @property
     def rx_ids(self) -> tuple[CanId, ...]:
         """Exactly the ids the bridge consumes."""
@@ -35,7 +45,7 @@ class HostCodec:
         """python-can / SocketCAN kernel filters for :attr:`rx_ids` (exact id, exact frame format)."""
         return can_filters(self.rx_ids)
 
-    def decode(self, arbitration_id: int, is_extended_id: bool, data: bytes,
+    def decode(self, arbitration_id: int, is_extended_id: bool, data: bytes | bytearray,
                timestamp: float = 0.0) -> Feedback:
         """Decode one received frame. Raises FrameError: unknown_id, bad_dlc, crc, range."""
         handler = self._rx.get(arbitration_id | EXT_FLAG if is_extended_id else arbitration_id)
@@ -63,17 +73,20 @@ class HostCodec:
             raise plan.setpoint.error(FrameError.UNSUPPORTED,
                                       f"wheel {self.wheels[wheel_index].name!r} has no steering")
         if plan.mode is not None:
-            values[plan.mode] = plan.mode_velocity if steering_rad is None else plan.mode_steer
+            mode = plan.mode_velocity if steering_rad is None else plan.mode_steer
+            assert mode is not None  # the compiler requires both mode values of a mapped setpoint_mode
+            values[plan.mode] = mode
         elif steering_rad is None and plan.steer is not None and plan.steer_frame is None:
             # no mode signal to say "hold": sending the default angle would turn the wheel
             raise plan.setpoint.error(FrameError.UNSUPPORTED, "this mapping has no setpoint_mode to hold "
                                       "the steering angle; pass steering_rad")
-        if steering_rad is None or plan.steer_frame is not None:
-            out = [plan.setpoint.encode(values, counter, timestamp)]
-            if steering_rad is not None:
-                steer = {plan.steer.signal: steering_rad / plan.steer.factor}
-                out.append(plan.steer_frame.encode(steer, counter, timestamp))
-            return out
+        if steering_rad is None:
+            return [plan.setpoint.encode(values, counter, timestamp)]
+        assert plan.steer is not None  # a wheel without steering raised above
+        if plan.steer_frame is not None:
+            steer = {plan.steer.signal: steering_rad / plan.steer.factor}
+            return [plan.setpoint.encode(values, counter, timestamp),
+                    plan.steer_frame.encode(steer, counter, timestamp)]
         values[plan.steer.signal] = steering_rad / plan.steer.factor
         return [plan.setpoint.encode(values, counter, timestamp)]
 
@@ -84,6 +97,7 @@ class HostCodec:
         if plan.enable is None:
             return []
         state = plan.enable_on if enabled else plan.enable_off
+        assert plan.enable_state is not None and state is not None  # the compiler requires them with enable
         return [plan.enable.encode({plan.enable_state: state}, counter, timestamp)]
 
     def encode_estop(self, *, counter: int = 0, timestamp: float = 0.0) -> list[can.Message]:
@@ -101,7 +115,7 @@ class HostCodec:
         return out
 
 
-def feedback_decoder(lay: RxLayout) -> Callable[[bytes, float], Feedback]:
+def feedback_decoder(lay: RxLayout) -> Callable[[bytes | bytearray, float], Feedback]:
     """The generic decoder of one rx message: its guarded decoder (DLC, CRC, ranges), then every field it
     carries as a :class:`Feedback` (what :meth:`HostCodec.decode` returns)."""
     unpack = lay.unpack
@@ -114,7 +128,7 @@ def feedback_decoder(lay: RxLayout) -> Callable[[bytes, float], Feedback]:
     counting = spec is not None
     new = tuple.__new__
 
-    def handle(data: bytes, timestamp: float) -> Feedback:
+    def handle(data: bytes | bytearray, timestamp: float) -> Feedback:
         v = unpack(data)  # raises FrameError: bad_dlc, crc, range
         pos = raw = vel = ang = rate = state = err = cnt = None
         if i_pos >= 0:

@@ -36,9 +36,9 @@ class RxLayout:
     wheel: int
     kind: FeedbackKind
     length: int
-    crc: Callable[[bytes], int] | None = field(repr=False)
+    crc: Callable[[bytes | bytearray], int] | None = field(repr=False)
     crc_init: int | None
-    unpack: Callable[[bytes], tuple] = field(repr=False)
+    unpack: Callable[[bytes | bytearray], tuple] = field(repr=False)
     error: Callable[..., FrameError] = field(repr=False)
     position: int
     position_factor: float
