@@ -35,6 +35,7 @@ import functools
 import importlib
 import inspect
 import math
+import types
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -222,7 +223,8 @@ def _preset_class(kind: DriveType) -> type:
     params.sort(key=lambda f: f[2].default is not dataclasses.MISSING)  # required ones first (stable)
     fields = [("type", DriveType, spec(doc=_TYPE_DOC)), *params,
               ("odometry", OdometrySection, spec(factory=OdometrySection)),
-              ("wheels", tuple[WheelOverride, ...] | None,
+              # tuple[WheelOverride, ...]: a class made at import, which mypy cannot take as a type
+              ("wheels", types.GenericAlias(tuple, (WheelOverride, ...)) | None,
                spec(None, doc="per-wheel geometry overrides of the preset, matched by name (any wheel key)")),
               ("steering_groups", tuple[GroupSection, ...] | None,
                spec(None, doc="replace the preset's steering couplings"))]

@@ -148,6 +148,6 @@ def replay(frames: Iterable[can.Message], protocol: Protocol, model: DriveModel,
         last_stamp = msg.timestamp
     if progress is not None:
         progress(n)
-    arrays = [np.frombuffer(c, dtype=np.float64) if len(c) else np.empty(0) for c in cols]
-    return ReplayResult(pipe.estimator.pose, *arrays, frames=n, used=used, ignored=ignored, bad=bad,
+    t, x, y, theta, vx, vy, wz = (np.frombuffer(c, dtype=np.float64) if len(c) else np.empty(0) for c in cols)
+    return ReplayResult(pipe.estimator.pose, t, x, y, theta, vx, vy, wz, frames=n, used=used, ignored=ignored, bad=bad,
                         first_stamp=first_stamp, last_stamp=last_stamp)

@@ -36,7 +36,7 @@ import typing
 from collections.abc import Callable, Mapping
 from enum import Enum
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeGuard
 
 from amrbridge.errors import ConfigError
 
@@ -183,6 +183,11 @@ def hints(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
 
+def _is_section(hint: Any) -> TypeGuard[type]:
+    """``hint`` is a dataclass type (a nested section)."""
+    return isinstance(hint, type) and dataclasses.is_dataclass(hint)
+
+
 def _fields(cls: type) -> list[dataclasses.Field]:
     return [f for f in dataclasses.fields(cls) if f.init]
 
@@ -249,7 +254,7 @@ def convert(value: Any, hint: Any, meta: Mapping[str, Any] | None = None, base_d
     if value is None:
         if optional:
             return None
-        if dataclasses.is_dataclass(hint):
+        if _is_section(hint):
             return _build(hint, {}, None, base_dir)
     origin = typing.get_origin(hint)
     if hint is float:
@@ -303,14 +308,14 @@ def convert(value: Any, hint: Any, meta: Mapping[str, Any] | None = None, base_d
             if not isinstance(k, str):
                 raise Invalid(f"expected a name as key, got {_describe(k)}", path=str(k))
             try:
-                if dataclasses.is_dataclass(item):
+                if _is_section(item):
                     out_map[k] = v if isinstance(v, item) else _build(item, v, k, base_dir)
                 else:
                     out_map[k] = convert(v, item, None, base_dir)
             except Invalid as exc:
                 raise Invalid(exc.reason, path=_join(k, exc.path)) from None
         return out_map
-    if dataclasses.is_dataclass(hint):
+    if _is_section(hint):
         return value if isinstance(value, hint) else _build(hint, value, None, base_dir)
     if hint is Any:
         return value
@@ -398,8 +403,9 @@ def anchor(exc: ConfigError, path: str, doc: YamlDoc | None) -> ConfigError:
 
 def validate(obj: Any) -> None:
     """Check a dataclass built in code against its declarations. Raises Invalid naming the field."""
-    types_ = hints(type(obj))
-    for f in _fields(type(obj)):
+    cls: type = type(obj)
+    types_ = hints(cls)
+    for f in _fields(cls):
         if f.metadata.get("internal"):
             continue
         value = getattr(obj, f.name)
@@ -467,7 +473,8 @@ def type_name(hint: Any) -> str:
 def default_text(f: dataclasses.Field) -> str:
     if _required(f):
         return "required"
-    value = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+    factory = f.default_factory  # not required: a default or a factory
+    value = factory() if f.default is dataclasses.MISSING and factory is not dataclasses.MISSING else f.default
     data = to_data(value)
     if data is None:
         return "null"
@@ -491,14 +498,14 @@ def describe(cls: type, prefix: str = "") -> list[Row]:
         item = typing.get_args(inner)[0] if typing.get_origin(inner) is tuple else None
         value = typing.get_args(inner)[1] if typing.get_origin(inner) in (dict, Mapping) and \
             len(typing.get_args(inner)) == 2 else None
-        if dataclasses.is_dataclass(inner):
+        if _is_section(inner):
             rows.extend(describe(inner, f"{path}."))
             continue
         rule: Rule | None = f.metadata.get("rule")
         rows.append(Row(path, type_name(hint), default_text(f), f.metadata.get("unit", ""),
                         rule.text if rule is not None else "", f.metadata.get("doc", ""), hint, f))
-        if dataclasses.is_dataclass(item):
+        if _is_section(item):
             rows.extend(describe(item, f"{path}[i]."))
-        elif dataclasses.is_dataclass(value):
+        elif _is_section(value):
             rows.extend(describe(value, f"{path}.<name>."))
     return rows

@@ -17,7 +17,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import yaml
 
@@ -41,8 +41,9 @@ class _Loader(yaml.SafeLoader):
     def compose_node(self, parent: Any, index: Any) -> Any:
         event = self.peek_event()
         if isinstance(event, yaml.AliasEvent):
+            # the pure-Python SafeLoader's marks are yaml.error.Mark (the stubs also allow libyaml's)
             raise yaml.composer.ComposerError(None, None, f"aliases are not allowed (*{event.anchor})",
-                                              event.start_mark)
+                                              cast("yaml.error.Mark | None", event.start_mark))
         if getattr(event, "anchor", None) is not None:
             raise yaml.composer.ComposerError(None, None, f"anchors are not allowed (&{event.anchor})",
                                               event.start_mark)

@@ -216,14 +216,14 @@ def solve(cw: Point, ccw: Point, side: float, separation: float, *, straight: Po
     so knowing it also sharpens E_d and E_b."""
     first = first_order(cw, ccw, side, separation)
     measured = [cw[0], cw[1], ccw[0], ccw[1]]
-    p = [first.e_d, first.e_b]
+    guess = [first.e_d, first.e_b]
     length = None
     if straight is not None:
         length = side if straight_side is None else straight_side
         _check(length, separation)
         measured += [straight[0], straight[1]]
-        p.append(math.hypot(length + straight[0], straight[1]) / length)  # chord / L: E_s to first order
-    target, p = np.array(measured, dtype=float), np.array(p)
+        guess.append(math.hypot(length + straight[0], straight[1]) / length)  # chord / L: E_s to first order
+    target, p = np.array(measured, dtype=float), np.array(guess)
     h = 1e-7
     iterations = 0
     for iterations in range(1, max_iterations + 1):  # noqa: B007 - reported

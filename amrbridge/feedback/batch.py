@@ -140,6 +140,7 @@ def _checked(e: RxPlan, frames: Frames, idx: np.ndarray, max_speed: float) -> _V
         if np.any(crc != rows[:, lay.length - 1]):
             raise NotApplicable(f"{e.name}: a CRC error (crc)")
     signals = lay.signals
+    assert signals is not None  # the plan took only layouts the batch decoder covers
     values: dict[int, np.ndarray] = {}
 
     def value(i: int) -> np.ndarray:
@@ -149,6 +150,7 @@ def _checked(e: RxPlan, frames: Frames, idx: np.ndarray, max_speed: float) -> _V
 
     for s in lay.checked:
         v = value(signals.index(s))
+        assert s.bounds is not None  # lay.checked: the signals with bounds
         lo, hi = s.bounds
         if not np.all((lo <= v) & (v <= hi)):  # also NaN
             raise NotApplicable(f"{e.name}: {s.name} out of its DBC range (range)")
@@ -169,12 +171,14 @@ def signal_values(e: RxPlan, rows: np.ndarray, i: int) -> np.ndarray:
     (frames × 8 payload bytes), as the generated decoder computes them: the raw field from its
     :class:`SignalLayout` (numpy dtype = its struct code), then ``raw * scale + offset``. The first and last
     rows are cross-checked against the decoder itself (NotApplicable if they differ)."""
-    s = e.layout.signals[i]
-    if s.is_field and not (s.size == 8 and not s.is_float):  # int64 beyond float64's 2**53: not here
+    signals = e.layout.signals
+    assert signals is not None  # the plan took only layouts the batch decoder covers
+    s = signals[i]
+    if s.code is not None and not (s.size == 8 and not s.is_float):  # a field; int64 beyond float64's 2**53: not here
         raw = np.ndarray((len(rows),), np.dtype((s.order or "") + s.code), buffer=rows, offset=s.byte,
                          strides=(rows.strides[0],))
         raw = raw.astype(np.float64 if s.is_float else np.int64)
-    elif not s.is_field:
+    elif s.code is None:  # not s.is_field
         raw = (rows[:, s.byte].astype(np.int64) >> s.shift) & ((1 << s.length) - 1)
         if s.signed:
             sign = 1 << (s.length - 1)
@@ -219,7 +223,7 @@ def _samples(plan: FeedbackPlan, wheel: int, feeds: dict, stamps: np.ndarray) ->
     # position and speed-only frames: speed integration until the first position frame, then position only
     p_idx = position[1] if position is not None else np.empty(0, np.int64)
     s_idx = speed[1] if speed is not None else np.empty(0, np.int64)
-    if not len(p_idx):
+    if position is None or not len(p_idx):
         if speed is None:
             return empty
         e, idx, values = speed
@@ -234,7 +238,7 @@ def _samples(plan: FeedbackPlan, wheel: int, feeds: dict, stamps: np.ndarray) ->
             raise NotApplicable(f"wheel {plan.model.wheels[wheel].name}: position frames missing mid-log "
                                 "(speed integration between position frames)")
     e_p, _, p_values = position
-    if np.any(before):
+    if speed is not None and np.any(before):
         v = speed[2].speed[before]
         head = _speed_track(s_idx[before], stamps[s_idx[before]], v, 0.0)
         # anchored where the speed took the wheel: the latest speed (the position frame's own, if it has one)
@@ -252,6 +256,7 @@ def _position_track(e: RxPlan, idx: np.ndarray, values: _Values, stamp: np.ndarr
     then φ continued by each change of the position (the handler's tick unwrapping / angle difference)."""
     lay = e.layout
     value = values.position
+    assert value is not None  # a position feed
     spec = lay.counter_spec
     if spec is None:  # an angle: Δ of (value × factor)
         reading = value * lay.position_factor
@@ -314,15 +319,15 @@ def _steps(samples: list[_Samples]) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     sets = min(len(s.index) - f for s, f in zip(samples, first, strict=True))
     if sets <= 0:
         return none
-    k = first[None, :] + np.arange(sets)[:, None]  # sets × wheels: each wheel's sample number in each set
-    index = np.stack([s.index[k[:, i]] for i, s in enumerate(samples)], axis=1)
+    nums = first[None, :] + np.arange(sets)[:, None]  # sets × wheels: each wheel's sample number in each set
+    index = np.stack([s.index[nums[:, i]] for i, s in enumerate(samples)], axis=1)
     # set j is complete at its last sample; every sample of set j + 1 must come after that
     if sets > 1 and np.any(index[1:] <= index[:-1].max(axis=1)[:, None]):
         raise NotApplicable("a set without one sample of every wheel (lost frames, or irregular order)")
-    stamp = np.stack([s.stamp[k[:, i]] for i, s in enumerate(samples)], axis=1)
-    angle = np.stack([s.angle[k[:, i]] for i, s in enumerate(samples)], axis=1)
-    prev_stamp = np.stack([s.stamp[k[:, i] - 1] for i, s in enumerate(samples)], axis=1)
-    prev_angle = np.stack([s.angle[k[:, i] - 1] for i, s in enumerate(samples)], axis=1)
+    stamp = np.stack([s.stamp[nums[:, i]] for i, s in enumerate(samples)], axis=1)
+    angle = np.stack([s.angle[nums[:, i]] for i, s in enumerate(samples)], axis=1)
+    prev_stamp = np.stack([s.stamp[nums[:, i] - 1] for i, s in enumerate(samples)], axis=1)
+    prev_angle = np.stack([s.angle[nums[:, i] - 1] for i, s in enumerate(samples)], axis=1)
     carried = first == np.array(last)  # its track runs from the start's base to that sample
     prev_stamp[0, carried], prev_angle[0, carried] = t0, base[carried]
     t = stamp.min(axis=1)

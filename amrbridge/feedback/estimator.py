@@ -48,6 +48,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, MutableSequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -56,6 +57,9 @@ from amrbridge.feedback.plan import FeedbackPlan, RxPlan, measured_wheels
 from amrbridge.feedback.rules import CARRY, JUMP_WINDOW, MIN_STEP, ImplausibleFeedback
 from amrbridge.kinematics.model import DriveModel
 from amrbridge.kinematics.wheels import WheelType
+
+if TYPE_CHECKING:
+    from amrbridge.can.protocol.layouts import RxLayout
 from amrbridge.odometry import Integration, Pose2D, Twist2D, integrate, positional_new
 
 __all__ = ["HISTORY", "Estimator", "FrameHandler", "OdometryStep", "WheelState"]
@@ -91,7 +95,7 @@ class WheelState:
     reading_stamp: float = -math.inf
     velocity_only: bool = True  # the wheel's latest encoder frame carried no position
     status_values: tuple = ()  # the decoded values of the latest frame with status, and its layout
-    status_layout: object = field(default=None, repr=False)
+    status_layout: RxLayout | None = field(default=None, repr=False)
     history: list = field(default_factory=list, repr=False)  # (stamp, angle) samples before the clock runs
 
     @property
@@ -182,7 +186,7 @@ class Estimator:
 
     # ------------------------------------------------------------------ frames in
     def handlers(self, plan: FeedbackPlan, follow: Callable[[int], Callable[[int], None]],
-                 received: MutableSequence[float]) -> dict[int, FrameHandler]:
+                 received: MutableSequence[float] | np.ndarray) -> dict[int, FrameHandler]:
         """The frame handler of every encoder and steering receive id of ``plan``, by key.
 
         ``follow(source)`` gives the rolling-counter check of rx message ``source``
@@ -201,7 +205,7 @@ class Estimator:
         return out
 
     def _encoder_handler(self, e: RxPlan, both: bool, follow: Callable[[int], None] | None,
-                         received: MutableSequence[float]) -> FrameHandler:
+                         received: MutableSequence[float] | np.ndarray) -> FrameHandler:
         """One encoder receive id: decode and check, then the wheel's sample (module docstring). ``both``: the
         wheel has position frames and velocity-only frames (VESC: ``plan.mixed``)."""
         lay = e.layout
@@ -211,7 +215,7 @@ class Estimator:
         has_status = bool(lay.flags) or lay.state >= 0 or lay.error_code >= 0
         spec = lay.counter_spec
         counted = spec is not None
-        if counted:
+        if spec is not None:
             bits, direction, ticks = spec.bits, spec.direction, spec.ticks_per_wheel_rev
             mask, top, half = (1 << bits) - 1, 1 << bits, bits - 1
         wheel, measured = e.wheel, e.measured
@@ -237,7 +241,7 @@ class Estimator:
             if has_pos:
                 if counted:
                     raw = v[i_pos]
-                    last = w.last_raw
+                    last: int | float | None = w.last_raw  # a count here, an angle below
                     w.last_raw = raw
                     if last is not None:
                         d = (raw - last) & mask
@@ -274,6 +278,7 @@ class Estimator:
                     phi = w.position
                 else:
                     if limited:
+                        assert t_last is not None  # a wheel with a last reading has a sample
                         window = stamp - t_last
                         if not abs(delta) <= bound * (window if window > JUMP_WINDOW else JUMP_WINDOW):
                             raise ImplausibleFeedback(f"wheel '{name}': position step {delta!r} rad is faster "
@@ -428,9 +433,11 @@ class Estimator:
             if not self._start() or self._missing:
                 return None
             t_prev = self._step_stamp  # every wheel already has a sample of the first set
+            assert t_prev is not None  # _start() set it
         t_set = math.inf  # the earliest of the measured wheels' latest sample stamps
         for w in self._measured_states:
             t = w.last_stamp
+            assert t is not None  # a set is complete when every measured wheel has a sample
             if t < t_set:
                 t_set = t
         dt = t_set - t_prev

@@ -100,7 +100,7 @@ class FeedbackPlan:
         """One line per receive id: what it is for and how it is checked (for ``-v`` output and docs)."""
         out = []
         for e in self.entries:
-            what = "|".join(c.name.lower() for c in Carries if c in e.carries) or "nothing"
+            what = "|".join((c.name or "").lower() for c in Carries if c in e.carries) or "nothing"
             unmeasured = " (unmeasured)" if e.kind is FeedbackKind.ENCODER and not e.measured else ""
             out.append(f"{e.name} (0x{e.key & 0x1FFFFFFF:X}{' ext' if e.key > 0x1FFFFFFF else ''}): wheel "
                        f"{e.wheel_name} {what}{unmeasured}; checks {', '.join(e.checks)}")

@@ -55,7 +55,7 @@ class CommandGate:
     model: DriveModel
     limits: Limits
     safety: Safety
-    headings: np.ndarray = field(default=None)  # type: ignore[assignment]
+    headings: np.ndarray = field(default=None)  # type: ignore[arg-type]  # None: __post_init__ sets the default
     _v0: np.ndarray = field(default_factory=lambda: np.zeros(3))
     _v1: np.ndarray = field(default_factory=lambda: np.zeros(3))
 

@@ -44,7 +44,8 @@ class GroundTruth:
     _ROLL, _SWEDISH, _SKID = 0, 1, 2
 
     def __init__(self, model: DriveModel) -> None:
-        kinds, slot = [], {}
+        kinds: list[int | None] = []
+        slot: dict[int, int] = {}
         for i, w in enumerate(model.wheels):
             if w.type is WheelType.STEERABLE:
                 slot[i] = len(slot)
@@ -74,8 +75,8 @@ class GroundTruth:
         b = np.zeros(self._n_rows)
         k = 0
         headings = list(self._heading)
-        for i, s in self._steer_slot.items():
-            headings[i] = float(steering[s])  # type: ignore[index]
+        for i, j in self._steer_slot.items():
+            headings[i] = float(steering[j])  # type: ignore[index]  # given whenever the drive steers
         for i, kind in enumerate(self._kind):
             if kind is None:
                 continue
