@@ -459,7 +459,7 @@ def decode_cmd_vel(payload: bytes | bytearray | memoryview, encoding: str | None
         raise PayloadError("encoding", f"unsupported encoding {encoding!r} (use application/json or "
                                        "application/cdr)")
     if kind == "cdr":
-        return _command_from_cdr(data, encoding.split(";", 1)[1].strip() if ";" in encoding else "")
+        return _command_from_cdr(data, encoding.split(";", 1)[1].strip() if encoding and ";" in encoding else "")
     if kind == "unset" and _looks_like_twist_cdr(data):
         return _command_from_cdr(data)
     return _command_from_json(_parse_json(data))

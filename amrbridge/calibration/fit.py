@@ -161,8 +161,8 @@ class FitResult:
     lm: LMResult
 
     @staticmethod
-    def from_lm(names: Sequence[str], initial: Sequence[float], lm: LMResult, split: Callable[[np.ndarray], tuple],
-                initial_residuals: np.ndarray, samples: int) -> FitResult:
+    def from_lm(names: Sequence[str], initial: Sequence[float] | np.ndarray, lm: LMResult,
+                split: Callable[[np.ndarray], tuple], initial_residuals: np.ndarray, samples: int) -> FitResult:
         p0 = np.asarray(initial, dtype=float)
         values = p0 * (1.0 + lm.u)
         cov = lm.covariance * np.outer(p0, p0)

@@ -17,11 +17,14 @@ from __future__ import annotations
 import copy
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from amrbridge.kinematics.drives import PRESETS, DriveType
 from amrbridge.kinematics.model import DriveModel
 from amrbridge.kinematics.wheels import WheelType
+
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = ["Geometry", "Parameter"]
 
@@ -70,7 +73,7 @@ class Geometry:
     def values(self) -> tuple[float, ...]:
         return tuple(p.value for p in self.parameters)
 
-    def drive_section(self, values: Sequence[float]) -> dict[str, Any]:
+    def drive_section(self, values: Sequence[float] | np.ndarray) -> dict[str, Any]:
         """The robot's ``drive:`` mapping with ``values`` (in :attr:`names` order) written in."""
         if len(values) != len(self.parameters):
             raise ValueError(f"expected {len(self.parameters)} values ({', '.join(self.names)}), got {len(values)}")
@@ -88,7 +91,7 @@ class Geometry:
             entry[p.key] = v
         return m
 
-    def build(self, values: Sequence[float]) -> DriveModel:
+    def build(self, values: Sequence[float] | np.ndarray) -> DriveModel:
         """The drive model for ``values``, built by the configuration loader from :meth:`drive_section`.
 
         Raises:

@@ -78,7 +78,7 @@ class RosPublisher:
             reliability=zenoh.Reliability.RELIABLE if qos.reliability is Reliability.RELIABLE
             else zenoh.Reliability.BEST_EFFORT)
         self._listener: Any = self._pub.declare_matching_listener(self._on_matching)
-        self.matched = bool(self._pub.matching_status.matching)
+        self.matched = bool(self._pub.matching_status.matching)  # type: ignore[attr-defined]  # stub: bool; is MatchingStatus
         self._token: Any = session.liveliness().declare_token(token)
 
     def _on_matching(self, status: Any) -> None:  # Zenoh thread: one attribute store

@@ -13,6 +13,7 @@ setpoint for longer than ``window`` is slipping (spinning above) or stalled/lock
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,8 +42,8 @@ def redundancy(model: DriveModel, steering: np.ndarray | None = None) -> int:
     return int(rolling - (np.linalg.matrix_rank(a) - rank_s))
 
 
-def residual_check(model: DriveModel, speeds: np.ndarray, steering: np.ndarray | None, residual: float,
-                   threshold: float) -> SlipFlag | None:
+def residual_check(model: DriveModel, speeds: Sequence[float] | np.ndarray, steering: np.ndarray | None,
+                   residual: float, threshold: float) -> SlipFlag | None:
     """Check 3 for one odometry step (``residual`` from the same forward solve)."""
     if residual <= threshold:
         return None

@@ -28,6 +28,7 @@ from __future__ import annotations
 import logging
 import math
 import typing
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -54,8 +55,10 @@ class Frame(typing.Protocol):
     arbitration_id: int
     is_extended_id: bool
     is_error_frame: bool
-    data: bytes | bytearray
     timestamp: float
+
+    @property
+    def data(self) -> bytes | bytearray: ...  # read-only, so python-can's bytearray attribute matches
 
 
 @dataclass(frozen=True)
@@ -153,7 +156,7 @@ class BridgeCore:
         return self.path.enable(False)
 
     # ------------------------------------------------------------------ CAN input
-    def on_frames(self, batch: list[Frame], now: float) -> list[OdometryStep] | tuple[OdometryStep, ...]:
+    def on_frames(self, batch: Sequence[Frame], now: float) -> list[OdometryStep] | tuple[OdometryStep, ...]:
         """Received frames (``now`` their receive time); returns the odometry steps they completed."""
         on_frame, c = self.feedback.on_frame, self.counters
         steps: list[OdometryStep] | None = None
