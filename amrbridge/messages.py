@@ -24,7 +24,7 @@ import json
 import math
 import struct
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, fields, is_dataclass
+from dataclasses import dataclass, field, fields, is_dataclass
 from functools import lru_cache
 from pathlib import PurePath
 from typing import Any
@@ -93,6 +93,9 @@ class Command:
     vx: float = 0.0
     vy: float = 0.0
     wz: float = 0.0
+    # when the source says it was sent: a TwistStamped header [s since the Unix epoch]; None without one
+    # (or a zero stamp, which ROS uses for "not stamped"). Not part of equality: the same command.
+    stamp: float | None = field(default=None, compare=False)
 
 
 class EstopAction(enum.Enum):
@@ -366,13 +369,20 @@ def decode_twist_cdr(payload: bytes | bytearray | memoryview) -> tuple[float, fl
 def decode_twist_stamped_cdr(payload: bytes | bytearray | memoryview) -> tuple[float, float, float]:
     """``(twist.linear.x, twist.linear.y, twist.angular.z)`` of a CDR ``geometry_msgs/msg/TwistStamped``
     (either byte order), through rosbags; raises :class:`PayloadError` ("cdr"). The header is not used."""
+    return _twist_stamped(payload)[:3]
+
+
+def _twist_stamped(payload: bytes | bytearray | memoryview) -> tuple[float, float, float, float | None]:
+    """TwistStamped → vx, vy, wz and the header stamp [s] (None for a zero stamp)."""
     from rosbags.serde import SerdeError
 
     try:
         msg = _typestore().deserialize_cdr(bytes(payload), TWIST_STAMPED_TYPE)
     except SerdeError as err:
         raise PayloadError("cdr", f"not a TwistStamped: {err}") from None
-    return msg.twist.linear.x, msg.twist.linear.y, msg.twist.angular.z
+    sec, nsec = msg.header.stamp.sec, msg.header.stamp.nanosec
+    stamp = None if sec == 0 and nsec == 0 else sec + nsec * 1e-9
+    return msg.twist.linear.x, msg.twist.linear.y, msg.twist.angular.z, stamp
 
 
 # --------------------------------------------------------------------------- cmd_vel in
@@ -430,15 +440,16 @@ def _command_from_json(obj: Any) -> Command:
 
 
 def _command_from_cdr(data: bytes, schema: str = "") -> Command:
+    stamp = None
     if schema == TWIST_STAMPED_TYPE:
-        vx, vy, wz = decode_twist_stamped_cdr(data)
+        vx, vy, wz, stamp = _twist_stamped(data)
     elif schema in ("", TWIST_TYPE):
         vx, vy, wz = decode_twist_cdr(data)
     else:
         raise PayloadError("encoding", f"unsupported CDR schema {schema!r} (use {TWIST_TYPE} or {TWIST_STAMPED_TYPE})")
     if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(wz)):
         raise PayloadError("not_finite", f"Twist has a non-finite value ({vx}, {vy}, {wz})")
-    return Command(vx, vy, wz)
+    return Command(vx, vy, wz, stamp)
 
 
 def decode_cmd_vel(payload: bytes | bytearray | memoryview, encoding: str | None = None, *,

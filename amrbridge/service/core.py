@@ -5,8 +5,11 @@ the clock)::
 
     start(now)                              → state starting; timeouts count from now
     on_frames(batch, now)                   → odometry steps (to publish); counters, slip check 3
-    on_cmd_vel(payload, encoding, now)      → Verdict: admitted command, refusal or bad payload; wake?
-    on_estop(payload, encoding, delete)     → frames to send at once (e-stop) or none (clear)
+    judge_cmd_vel(payload, encoding, age)   → Verdict (pure, thread-safe: the Zenoh thread calls it per sample)
+    take(verdict, born, now)                → the verdict applied (counted; an admitted command is the newest)
+    on_cmd_vel(payload, encoding, now)      → judge + take in one (tests, tools)
+    restore_estop(problem)                  → before start: the e-stop kept in the state file is engaged
+    on_estop(payload, encoding, delete)     → frames to send at once (e-stop) or none (clear, or already engaged)
     on_link_down(detail) / on_link_up()     → fault bus / recovered; odometry re-baselined
     tick(now)                               → frames of this control tick (enable, setpoints, e-stop)
     heartbeat()                             → the host heartbeat frames
@@ -14,7 +17,12 @@ the clock)::
     status() / wheels(now)                  → the …/status and …/wheels documents
 
 ``now`` is monotonic time [s]: the receive time for frames and commands, the tick's scheduled time for
-``tick`` (so the limiters see equal steps; an early tick for a fresh command passes its real time).
+``tick`` (so the limiters see equal steps; an early tick for a fresh command, or the first after a stall,
+passes its real time).
+
+Command freshness: a command is *born* at its receive time minus its age by its own source stamp (Zenoh
+sample timestamp, TwistStamped header, ROS 2 attachment; 0 without one) and is acted on only while
+``now − born ≤ cmd_vel_timeout``: a loop stall, a backlog or a frozen process cannot make an old command new.
 
 The state is a function of facts — started, e-stop latched, faults raised, odometry seen — and
 :meth:`BridgeCore._update_state` is the one place that derives and assigns it, with a :class:`Reason`
@@ -28,6 +36,7 @@ from __future__ import annotations
 import logging
 import math
 import typing
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -41,7 +50,8 @@ from amrbridge.feedback import FeedbackPipeline
 from amrbridge.kinematics.wheels import WheelType
 from amrbridge.safety import Action, Refused, SlipFlag, StopLatch, TrackingCheck, redundancy, residual_check
 from amrbridge.service.command_path import CommandPath
-from amrbridge.service.status import Counters, Fault, FaultKey, Reason, State
+from amrbridge.service.frame_clock import FrameClock
+from amrbridge.service.status import Counters, Fault, FaultKey, FaultRecord, Reason, State
 
 log = logging.getLogger(__name__)
 
@@ -66,7 +76,22 @@ class Verdict:
     command: messages.Command | None = None  # admitted: the newest command from now on
     refused: Refused | None = None  # decoded, refused by admission (the previous command stays)
     bad: str | None = None  # did not decode (``messages.PayloadError.reason``)
+    expired: bool = False  # valid, but older than cmd_vel_timeout by its own stamp when it arrived
+    age: float = 0.0  # [s] by its own stamps when it arrived (0 without one)
     wake: bool = False  # act on it now, before the next tick (control.immediate_commands)
+
+    @property
+    def tally(self) -> str:
+        """The counter this verdict goes to: ``command``, ``expired``, ``bad:<reason>``, ``refused:<reason>``."""
+        if self.bad is not None:
+            return f"bad:{self.bad}"
+        if self.refused is not None:
+            return f"refused:{self.refused.reason.value}"
+        return "expired" if self.expired else "command"
+
+
+#: fault history entries kept for …/status
+FAULT_HISTORY = 16
 
 
 class BridgeCore:
@@ -88,6 +113,11 @@ class BridgeCore:
         self.flags: dict[str, SlipFlag] = {}  # slip checks flagged (or latched) right now, by check name
         self.last_error: str | None = None
         self.estop = False
+        self.instance: str | None = None  # this process' id (the shell sets it; in …/status)
+        self.clock = FrameClock(max(0.5, 2 * ctl.feedback_timeout))
+        self.history: deque[FaultRecord] = deque(maxlen=FAULT_HISTORY)
+        self._open_faults: dict[FaultKey, FaultRecord] = {}
+        self._now = -math.inf  # the latest time the core was given (fault records without a time of their own)
         self.command: messages.Command | None = None
         # a fresh command is acted on at once, unless a jerk limit needs equal steps
         self.immediate_commands = ctl.immediate_commands and not config.limits.jerk_limited
@@ -133,18 +163,41 @@ class BridgeCore:
     def _raise(self, key: FaultKey, detail: str) -> None:
         if key not in self.faults:
             log.error("%s", detail)
+            self.counters.faults += 1
+            rec = self._open_faults[key] = FaultRecord(str(key), detail, self._now)
+            self.history.append(rec)
         self.faults[key] = detail
         self.last_error = detail
 
+    def _clear(self, key: FaultKey) -> bool:
+        """Clear a fault (True if it was raised); its history record gets its end."""
+        if self.faults.pop(key, None) is None:
+            return False
+        rec = self._open_faults.pop(key, None)
+        if rec is not None:
+            rec.end = self._now
+        return True
+
     # ------------------------------------------------------------------ lifecycle
+    def restore_estop(self, problem: str | None = None) -> None:
+        """Before :meth:`start`: the e-stop was engaged when the last process ended (or its state file is
+        unreadable, ``problem``): the bridge starts in ``estop`` and stays there until an explicit clear."""
+        self.estop = True
+        if problem is not None:
+            log.error("%s", problem)
+            self.last_error = problem
+
     def start(self, now: float) -> None:
         """The bus and Zenoh are up: wait for feedback; the feedback and heartbeat timeouts count from ``now``."""
+        self._now = now
         self.feedback.restart_clocks(now)
         self._started = True
-        self._update_state(Reason.START)
+        self._update_state(Reason.ESTOP_RESTORED if self.estop else Reason.START)
 
     def shutdown(self) -> None:
         self._started = False
+        for key in list(self.faults):  # the history says when each fault ended
+            self._clear(key)
         self._update_state(Reason.SHUTDOWN)
 
     def zero_frames(self) -> list[Any]:
@@ -156,16 +209,20 @@ class BridgeCore:
     # ------------------------------------------------------------------ CAN input
     def on_frames(self, batch: list[Frame], now: float) -> list[OdometryStep] | tuple[OdometryStep, ...]:
         """Received frames (``now`` their receive time); returns the odometry steps they completed."""
-        on_frame, c = self.feedback.on_frame, self.counters
+        on_frame, c, clock = self.feedback.on_frame, self.counters, self.clock
+        self._now = now
         steps: list[OdometryStep] | None = None
         c.frames += len(batch)
         for msg in batch:
             if msg.is_error_frame:
                 c.error_frames += 1
                 continue
+            stamp = msg.timestamp
+            if clock.stepped(stamp, now):  # the wall clock behind the stamps stepped: a new baseline, no jump
+                self._on_clock_step(stamp, now)
             try:
                 step = on_frame(msg.arbitration_id | EXT_FLAG if msg.is_extended_id else msg.arbitration_id,
-                                msg.data, msg.timestamp, now)
+                                msg.data, stamp, now)
             except (FrameError, ImplausibleFeedback) as exc:
                 c.bad_frames[exc.reason] += 1
                 self.last_error = str(exc)
@@ -178,6 +235,15 @@ class BridgeCore:
                 else:
                     steps.append(step)
         return NO_STEPS if steps is None else steps
+
+    def _on_clock_step(self, stamp: float, now: float) -> None:
+        c = self.counters
+        c.clock_steps += 1
+        detail = (f"CAN frame timestamps stepped by {self.clock.last_step:+.3f} s against the receive time: "
+                  "wheels re-baselined (no pose jump)")
+        log.warning("%s", detail)
+        self.last_error = detail
+        self.feedback.rebaseline()
 
     def _on_step(self, step: OdometryStep, now: float) -> None:
         c = self.counters
@@ -235,43 +301,96 @@ class BridgeCore:
             if flag is not None:
                 self._raise(key, f"slip check {check} (action stop, latched): {flag.detail}")
                 self._update_state(Reason.FAULT)
-            elif self.faults.pop(key, None) is not None:
+            elif self._clear(key):
                 self._update_state(Reason.RECOVERED)
 
     # ------------------------------------------------------------------ Zenoh input
-    def on_cmd_vel(self, payload: bytes, encoding: str, now: float) -> Verdict:
-        """One cmd_vel sample received at ``now``: decoded, validated, admitted (or not)."""
+    def judge_cmd_vel(self, payload: bytes, encoding: str, *, wall: float | None = None,
+                      sent: float | None = None) -> Verdict:
+        """One cmd_vel sample, judged where it arrives: decoded, validated, admitted (or not), and its age by
+        its own stamps — ``sent`` [s since the epoch] by the transport (Zenoh timestamp, ROS 2 attachment),
+        a TwistStamped header — against ``wall``, the wall clock at receipt (the older stamp counts; a stamp
+        from the future is age 0). Expired when older than the timeout. Pure and thread-safe: reads only
+        the configuration."""
         try:
             cmd = messages.decode_cmd_vel(payload, encoding, max_bytes=self.config.safety.commands.max_payload)
         except messages.PayloadError as exc:
-            self.counters.bad_commands[exc.reason] += 1
-            self.last_error = f"cmd_vel: {exc}"
             return Verdict(bad=exc.reason)
         refused = self.path.admit(np.array([cmd.vx, cmd.vy, cmd.wz]))
         if refused is not None:  # slip check 1 (feasibility) or a cap; the previous command keeps its timeout
-            self.counters.refused_commands[refused.reason.value] += 1
-            self.last_error = f"cmd_vel refused: {refused}"
             return Verdict(refused=refused)
-        self.counters.commands += 1
-        self.command, self._cmd_time = cmd, now
-        return Verdict(command=cmd, wake=self.immediate_commands and self.state is State.RUNNING)
+        age = 0.0
+        if wall is not None:
+            for stamp in (sent, cmd.stamp):
+                if stamp is not None and math.isfinite(stamp):
+                    age = max(age, wall - stamp)
+        timeout = self.config.control.cmd_vel_timeout
+        return Verdict(command=cmd, age=age, expired=timeout > 0 and age > timeout)
+
+    def take(self, verdict: Verdict, born: float, now: float) -> Verdict:
+        """A judged command applied at ``now``: counted, and an admitted one that is still fresh (``born``:
+        its receive time minus its age by its stamp) is the newest from now on."""
+        c = self.counters
+        if verdict.bad is not None:
+            c.bad_commands[verdict.bad] += 1
+            self.last_error = f"cmd_vel: bad payload ({verdict.bad})"
+            return verdict
+        if verdict.refused is not None:
+            c.refused_commands[verdict.refused.reason.value] += 1
+            self.last_error = f"cmd_vel refused: {verdict.refused}"
+            return verdict
+        timeout = self.config.control.cmd_vel_timeout
+        if verdict.expired or (timeout > 0 and now - born > timeout):
+            c.expired_commands += 1
+            return Verdict(command=verdict.command, expired=True)
+        if born < self._cmd_time:  # an older command than the one held (another publisher's, delayed)
+            c.stale_commands += 1
+            return Verdict(command=verdict.command)
+        c.commands += 1
+        self.command, self._cmd_time = verdict.command, born
+        return Verdict(command=verdict.command, wake=self.immediate_commands and self.state is State.RUNNING)
+
+    def count(self, tally: str, n: int = 1) -> None:
+        """Counts of verdicts the receiving thread judged and dropped itself (``Verdict.tally`` names)."""
+        c = self.counters
+        kind, _, reason = tally.partition(":")
+        if kind == "bad":
+            c.bad_commands[reason] += n
+        elif kind == "refused":
+            c.refused_commands[reason] += n
+        elif kind == "expired":
+            c.expired_commands += n
+        elif kind == "stale":
+            c.stale_commands += n
+
+    def on_cmd_vel(self, payload: bytes, encoding: str, now: float, *, wall: float | None = None,
+                   sent: float | None = None) -> Verdict:
+        """One cmd_vel sample received at ``now`` (monotonic; ``wall``/``sent`` as in judge_cmd_vel)."""
+        verdict = self.judge_cmd_vel(payload, encoding, wall=wall, sent=sent)
+        return self.take(verdict, now - verdict.age, now)
 
     def on_estop(self, payload: bytes, encoding: str, delete: bool) -> list[Any]:
         """Any sample engages the latched e-stop (frames to send at once); only ``{"clear": true}`` clears it,
         and with it every latched slip stop. A clear also drops the current command: nothing from before
         resumes motion."""
         action = messages.EstopAction.ENGAGE if delete else messages.decode_estop(payload, encoding)
+        return self.on_estop_action(action)
+
+    def on_estop_action(self, action: messages.EstopAction) -> list[Any]:
+        """A decoded e-stop sample. Idempotent: engaging an engaged e-stop sends nothing (the control tick
+        re-sends the e-stop frames at the control rate), so a flood costs O(1) per sample and no bus time."""
         if action is messages.EstopAction.CLEAR:
             self.estop = False
             self.command = None
             for check, latch in self._latches.items():
                 latch.clear()
                 self.flags.pop(check, None)
-                self.faults.pop(FaultKey(Fault.SLIP, check), None)
+                self._clear(FaultKey(Fault.SLIP, check))
             self._update_state(Reason.ESTOP_CLEARED)
             return []
-        if not self.estop:
-            self.counters.estops += 1
+        if self.estop:
+            return []
+        self.counters.estops += 1
         self.estop = True
         self._update_state(Reason.ESTOP)
         return self.path.zero(estop=True)  # at once, not at the next control tick
@@ -288,7 +407,7 @@ class BridgeCore:
         """The bus is open again: counters and wheel baselines forgotten, odometry resumes without a jump."""
         self.feedback.rebaseline()
         self.counters.reconnects += 1
-        self.faults.pop(BUS, None)
+        self._clear(BUS)
         log.warning("CAN bus reconnected")
         self._update_state(Reason.RECOVERED)
 
@@ -303,6 +422,7 @@ class BridgeCore:
     def tick(self, now: float) -> list[Any]:
         """One control tick at ``now``: timeouts, check 4, the cmd_vel timeout, and the frames to send."""
         last, self._last_tick = self._last_tick, now
+        self._now = now
         # the limiters get the time since the last tick (an early tick makes two short ones), capped at one
         # period so a stalled loop does not earn a bigger jump
         dt = self.period if last is None else min(max(now - last, 1e-4), self.period)
@@ -317,7 +437,7 @@ class BridgeCore:
         if running and not self._enabled:
             frames.extend(self.path.enable(True))
             self._enabled = True
-        if self.estop:
+        if self.estop:  # the e-stop frames go out at the control rate while engaged, whatever arrives
             frames.extend(self.path.zero(estop=True))
         elif not running or cmd is None:
             frames.extend(self.path.zero())
@@ -343,12 +463,12 @@ class BridgeCore:
                 self._raise(self._fb_keys[i], f"feedback timeout: no encoder frame from wheel '{name}' for "
                                               f"{age:.2f} s")
             else:
-                self.faults.pop(self._fb_keys[i], None)
+                self._clear(self._fb_keys[i])
             if fb.heartbeat_expected[i]:
                 if now - fb.last_hb[i] > ctl.heartbeat_timeout:
                     self._raise(self._hb_keys[i], f"heartbeat lost: drive of wheel '{name}'")
                 else:
-                    self.faults.pop(self._hb_keys[i], None)
+                    self._clear(self._hb_keys[i])
         self._update_state(Reason.FAULT if self.faults else Reason.RECOVERED)
 
     def heartbeat(self) -> list[Any]:
@@ -377,14 +497,17 @@ class BridgeCore:
             "state": self.state.value,
             "state_reason": None if self.reason is None else self.reason.value,
             "robot": self.config.robot.name,
+            "instance": self.instance,
             "drive": self.model.name,
             "counters": self.counters.as_dict(),
             "last_error": self.last_error,
             "faults": self.fault_reasons,
+            "fault_history": [r.as_dict() for r in self.history],
             "checks": {"estop": self.estop,
                        "feedback_ok": Fault.FEEDBACK not in kinds,
                        "heartbeat_ok": Fault.HEARTBEAT not in kinds,
                        "bus_ok": BUS not in self.faults,
+                       "clock": {"steps": self.counters.clock_steps, "last_step": self.clock.last_step},
                        "slip": {c: {"wheel": f.wheel, "value": f.value, "detail": f.detail,
                                     "latched": c in self._latches}
                                 for c, f in self.flags.items()},

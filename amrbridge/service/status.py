@@ -4,6 +4,7 @@ States and the transitions the core makes (``BridgeCore._set_state`` is the only
 
     from                        reason          to
     stopped                     START           starting
+    stopped                     ESTOP_RESTORED  estop       (the state file kept the e-stop engaged)
     starting                    FEEDBACK        running     (the first odometry step)
     starting, running, fault    FAULT           fault       (in estop a fault is recorded, the state stays)
     fault                       RECOVERED       running     (starting if no odometry step came yet)
@@ -37,6 +38,7 @@ class Reason(Enum):
     RECOVERED = "recovered"  # every fault cleared
     ESTOP = "estop"  # an e-stop sample arrived
     ESTOP_CLEARED = "estop_cleared"  # {"clear": true}
+    ESTOP_RESTORED = "estop_restored"  # started with the e-stop the state file kept engaged
     SHUTDOWN = "shutdown"  # the bridge is stopping
 
 
@@ -59,6 +61,20 @@ class FaultKey:
 
 
 @dataclass
+class FaultRecord:
+    """One fault in …/status ``fault_history``: raised at ``start``, cleared at ``end`` (None: still raised);
+    times are the bridge's monotonic clock [s] (``now`` in the status document is the same clock)."""
+
+    fault: str  # kind:name
+    reason: str
+    start: float
+    end: float | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"fault": self.fault, "reason": self.reason, "start": self.start, "end": self.end}
+
+
+@dataclass
 class Counters:
     frames: int = 0  # CAN frames received
     feedback: int = 0  # decoded feedback frames
@@ -67,13 +83,17 @@ class Counters:
     poses: int = 0
     commands: int = 0  # valid cmd_vel samples
     bad_commands: Counter = field(default_factory=Counter)  # by PayloadError reason
-    stale_commands: int = 0  # replaced before the loop saw them (latest wins)
+    stale_commands: int = 0  # valid, but superseded by a newer one before the loop took it (latest wins)
+    expired_commands: int = 0  # valid, but older than cmd_vel_timeout by their source stamp (or a stall)
     refused_commands: Counter = field(default_factory=Counter)  # by safety reason
     setpoint_frames: int = 0
     send_errors: int = 0
     estops: int = 0
     reconnects: int = 0
     slip: Counter = field(default_factory=Counter)  # times each slip check was raised
+    faults: int = 0  # faults raised (each kind and wheel/check once until it clears)
+    clock_steps: int = 0  # CAN timestamp steps against the receive time (wheels re-baselined)
+    estop_samples: int = 0  # e-stop samples received (engaging an engaged e-stop costs nothing)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -82,5 +102,6 @@ class Counters:
             "bad_commands": dict(self.bad_commands), "stale_commands": self.stale_commands,
             "refused_commands": dict(self.refused_commands), "setpoint_frames": self.setpoint_frames,
             "send_errors": self.send_errors, "estops": self.estops, "reconnects": self.reconnects,
-            "slip": dict(self.slip),
+            "slip": dict(self.slip), "expired_commands": self.expired_commands, "faults": self.faults,
+            "clock_steps": self.clock_steps, "estop_samples": self.estop_samples,
         }
