@@ -33,7 +33,7 @@ import zenoh
 
 from amrbridge.kinematics.wheels import WheelType
 from amrbridge.messages import TWIST_STAMPED_TYPE, TWIST_TYPE
-from amrbridge.ros2.attachment import encode_attachment, gid_for
+from amrbridge.ros2.attachment import decode_attachment, encode_attachment, gid_for
 from amrbridge.ros2.cdr import (
     JOINT_STATE_TYPE,
     ODOMETRY_TYPE,
@@ -131,8 +131,10 @@ class Ros2Endpoints:
         self._next_id += 1
         return data_keyexpr(sec.domain_id, topic, ros_type, h), token
 
-    def declare(self, *, on_cmd_vel: Callable[[bytes, str, bool], None]) -> None:
-        """Announce the node, then its publishers and the two cmd_vel subscriptions."""
+    def declare(self, *, on_cmd_vel: Callable[..., None], stamps: bool = False) -> None:
+        """Announce the node, then its publishers and the two cmd_vel subscriptions. With ``stamps`` the handler
+        also gets the sample's source timestamp [s since the epoch] and the publisher's GID (hex) from the
+        rmw_zenoh attachment (None, None without a readable one)."""
         s = self.session
         self._declared.append(s.liveliness().declare_token(self.node_token))
         outputs = [("odom", ODOMETRY_TYPE)]
@@ -148,7 +150,17 @@ class Ros2Endpoints:
             encoding = f"application/cdr;{ros_type}"
 
             def cb(sample: zenoh.Sample, encoding: str = encoding) -> None:  # Zenoh thread: copy and hand over
-                on_cmd_vel(sample.payload.to_bytes(), encoding, sample.kind == zenoh.SampleKind.DELETE)
+                delete = sample.kind == zenoh.SampleKind.DELETE
+                if not stamps:
+                    on_cmd_vel(sample.payload.to_bytes(), encoding, delete)
+                    return
+                sent = source = None
+                att = sample.attachment
+                if att is not None:
+                    with contextlib.suppress(ValueError):
+                        a = decode_attachment(att.to_bytes())
+                        sent, source = a.source_timestamp * 1e-9, a.gid.hex()
+                on_cmd_vel(sample.payload.to_bytes(), encoding, delete, sent, source)
 
             self._declared.append(s.declare_subscriber(key, cb))
             self._declared.append(s.liveliness().declare_token(token))

@@ -5,25 +5,36 @@
     async with Bridge(load_config(path)) as bridge:
         await bridge.run()          # until bridge.stop() (SIGTERM/SIGINT in the CLI)
 
-Enter: compile the protocol, open the bus (kernel filters for exactly the consumed ids) and its frame
-reader, start the core, open the Zenoh session, declare the key space, start the supervisor, READY=1.
+Enter: compile the protocol, restore the e-stop from the state file, open the Zenoh session, refuse to
+start if another bridge holds this robot's ``…/alive`` token, open the bus (kernel filters for exactly the
+consumed ids) and its frame reader, start the core, declare the key space, start the supervisor, READY=1.
 The supervisor is one ``asyncio.TaskGroup`` that owns every task: control tick, host heartbeat, status,
 systemd watchdog, pose publisher and the bus link (its reconnect loop included), so nothing outlives it.
 Exit, in a fixed order: stop the tasks → zero setpoints (sent and on the bus) → STOPPING=1 → undeclare
 Zenoh (liveliness first) → close the session → stop the reader → close the bus. Exit is idempotent.
 
-Threads: only the CAN reader thread (virtual bus) and Zenoh's callback threads exist besides the loop, and
-both only hand data over (handoff.py); a ``…/status`` query reads the snapshot bytes the loop publishes
-(publisher.py). Nothing here blocks the loop except the Zenoh put, which is a non-blocking enqueue.
+Threads: the CAN reader thread (virtual bus) and Zenoh's callback threads hand data over (handoff.py); a
+cmd_vel sample is judged on the Zenoh thread that receives it (the core's pure ``judge_cmd_vel``), an
+e-stop sample decoded there and folded into one flag. A ``…/status`` query reads the snapshot bytes the loop
+publishes (publisher.py). The beat watcher thread withdraws ``…/alive`` while the control loop does not beat;
+the simulated drives (``simulate=True``) run on their own thread and loop. Nothing here blocks the loop
+except the Zenoh put (a non-blocking enqueue) and the state file's fsync on an e-stop change.
+
+Persistence: an e-stop that engages is sent at once (frames first: a stop never waits for a disk), then
+written to the state file (``service/state_file.py``), then acknowledged (the status snapshot says
+``estop``). A clear is written first, then applied. At start an engaged e-stop in the file is restored.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 import random
+import threading
 import time
+import uuid
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -36,8 +47,9 @@ from amrbridge.config import Config
 from amrbridge.errors import LinkError
 from amrbridge.estimator import Estimator, OdometryStep
 from amrbridge.safety import SlipFlag
+from amrbridge.service import state_file
 from amrbridge.service.core import BridgeCore
-from amrbridge.service.handoff import LatestSlot, to_loop
+from amrbridge.service.handoff import CommandSlot, EstopSlot
 from amrbridge.service.publisher import Publisher
 from amrbridge.service.status import Counters, State
 from amrbridge.systemd import Notifier
@@ -46,6 +58,10 @@ log = logging.getLogger(__name__)
 
 #: Reconnect backoff [s]: first delay, cap (each delay is jittered by ×0.5…1.5).
 BACKOFF = (0.1, 2.0)
+#: How long the start looks for another bridge's ``…/alive`` token and asks it for its instance [s].
+DUPLICATE_QUERY = 1.0
+#: ``…/alive`` is withdrawn while the control loop has not beaten for this long [s] (at least 3 periods).
+BEAT_LIMIT = 1.0
 
 
 class Bridge:
@@ -77,7 +93,15 @@ class Bridge:
         self._control_beat = time.monotonic()
         self._pose_pending: OdometryStep | None = None
         self._snapshot_rev = -1
-        self._cmd_slot: LatestSlot | None = None
+        self._cmd_slot: CommandSlot | None = None
+        self._estop_slot: EstopSlot | None = None
+        self.instance = self.core.instance = uuid.uuid4().hex[:12]  # this process, in …/status
+        path = state_file.default_path(config.control.state_file)
+        self.state_file = None if path is None else state_file.StateFile(path)
+        self._saved_estop: bool | None = None  # what the state file says (None: not read or not written yet)
+        self._zio: Any = None
+        self._beat_stop = threading.Event()
+        self._beat_thread: threading.Thread | None = None
 
     # ------------------------------------------------------------------ what the core knows
     @property
@@ -155,36 +179,124 @@ class Bridge:
 
         loop = asyncio.get_running_loop()
         cfg = self.config
+        self._restore()
+        init_logging()
+        self._session = await asyncio.to_thread(open_session, cfg.zenoh)
+        zio = self._zio = ZenohEndpoints(self._session, cfg.key_prefix)
+        # before the bus is opened: a refused duplicate puts nothing (not even zero setpoints) on it
+        await asyncio.to_thread(self._refuse_duplicate, zio)
         if self.simulate:
-            from amrbridge.sim.firmware import Firmware
+            from amrbridge.sim.firmware import FirmwareThread
 
-            self.firmware = Firmware(cfg, protocol=self.protocol)
+            self.firmware = FirmwareThread(cfg, protocol=self.protocol)
             await self.firmware.__aenter__()
         self._open_link()
         self.core.start(time.monotonic())  # timeouts count from here
-        init_logging()
-        self._session = await asyncio.to_thread(open_session, cfg.zenoh)
-        zio = ZenohEndpoints(self._session, cfg.key_prefix)
         publisher = self._publisher = Publisher(zio, cfg.control, self.core.estimator.wheels)
         self._refresh_snapshot()
         config_bytes = messages.encode_effective_config(cfg.as_dict())
-        slot = self._cmd_slot = LatestSlot(loop, self._on_cmd_vel)
-        def on_cmd_vel(p: bytes, e: str, d: bool) -> None:  # Zenoh thread: hand over with the receive time
-            slot.put((p, e, d, time.monotonic()))
+        on_cmd_vel = self._cmd_vel_receiver(loop)
+        estop_slot = self._estop_slot = EstopSlot(loop, self._on_estop)
+        engage = messages.EstopAction.ENGAGE
 
-        zio.declare(on_cmd_vel=on_cmd_vel,
-                    on_estop=to_loop(loop, self._on_estop),
+        def on_estop(p: bytes, e: str, d: bool, _sent: float | None, _source: str | None) -> None:
+            action = engage if d else messages.decode_estop(p, e)  # Zenoh thread: O(1), no queue
+            estop_slot.put(action, engage=action is engage)
+
+        zio.declare(on_cmd_vel=lambda p, e, d, sent, source: on_cmd_vel(p, e, d, sent, source or "zenoh"),
+                    on_estop=on_estop,
                     status_reply=lambda: publisher.status_snapshot,  # Zenoh thread: one attribute read
-                    config_reply=lambda: config_bytes)
+                    config_reply=lambda: config_bytes, stamps=True)
         if cfg.ros2.enabled:  # the ROS 2 graph (rmw_zenoh): cmd_vel into the same handler as the JSON key
             from amrbridge.ros2.endpoints import Ros2Endpoints
 
             ros = Ros2Endpoints(self._session, cfg)
-            ros.declare(on_cmd_vel=on_cmd_vel)
+            ros.declare(on_cmd_vel=lambda p, e, d, sent, source: on_cmd_vel(p, e, d, sent, source or "ros2"),
+                        stamps=True)
             publisher.ros2 = ros
         self._supervisor = loop.create_task(self._supervise(), name="supervisor")
+        self._control_beat = time.monotonic()
+        self._beat_thread = threading.Thread(target=self._watch_beat, name="amrbridge-beat", daemon=True)
+        self._beat_thread.start()
         self.notifier.ready()
         self.notifier.status(f"running: bus {cfg.can.interface}:{cfg.can.channel}, zenoh {cfg.key_prefix}")
+
+    def _restore(self) -> None:
+        """The state file's e-stop (an unreadable one counts as engaged)."""
+        if self.state_file is None:
+            return
+        loaded = self.state_file.load()
+        self._saved_estop = loaded.state.estop if loaded.problem is None else None
+        if loaded.state.estop:
+            self.core.restore_estop(loaded.problem)
+            log.warning("e-stop restored from %s: engaged until {\"clear\": true}", self.state_file.path)
+
+    def _persist(self) -> None:
+        """Write the core's e-stop to the state file if it changed (a failure is reported, never raised)."""
+        sf, estop = self.state_file, self.core.estop
+        if sf is None or estop == self._saved_estop:
+            return
+        try:
+            sf.save(state_file.Persisted(estop=estop))
+        except OSError as exc:
+            detail = f"state file {sf.path}: cannot be written ({exc}): the e-stop will not survive a restart"
+            log.error("%s", detail)
+            self.core.last_error = detail
+            return
+        self._saved_estop = estop
+
+    def _refuse_duplicate(self, zio: Any) -> None:
+        """Another bridge holds this robot's ``…/alive``: refuse (both would drive the robot). Zenoh thread."""
+        try:
+            taken = zio.others_alive(DUPLICATE_QUERY)
+        except Exception as exc:  # e.g. an ACL that does not allow the query: say so, do not refuse
+            log.warning("could not look for another bridge on %s: %s", zio.key("alive"), exc)
+            return
+        if not taken:
+            return
+        other = "unknown"
+        with contextlib.suppress(Exception):
+            reply = zio.query_status(DUPLICATE_QUERY)
+            if reply is not None:
+                other = str(json.loads(reply).get("instance") or "unknown")
+        raise LinkError(f"robot {self.config.robot.name!r}: another bridge (instance {other}) already serves "
+                        f"{zio.prefix}/* (its {zio.key('alive')} token is up); two bridges with one robot name "
+                        "would both drive it and interleave its pose: stop the other one or set another "
+                        "robot.name")
+
+    def _cmd_vel_receiver(self, loop: asyncio.AbstractEventLoop) -> Callable[..., None]:
+        """The Zenoh-thread handler of cmd_vel samples: judged at once (pure), dropped ones counted by reason,
+        a valid one into its publisher's slot with its birth time (receive time minus its age by its stamps)."""
+        slot = self._cmd_slot = CommandSlot(loop, self._on_commands)
+        judge, monotonic, wall = self.core.judge_cmd_vel, time.monotonic, time.time
+
+        def on_cmd_vel(p: bytes, e: str, _d: bool, sent: float | None, source: str) -> None:
+            received = monotonic()
+            verdict = judge(p, e, wall=wall(), sent=sent)
+            if verdict.command is None or verdict.expired:
+                slot.count(verdict.tally)
+            else:
+                slot.put(source, (verdict, received - verdict.age))
+
+        return on_cmd_vel
+
+    def _watch_beat(self) -> None:
+        """Thread: withdraw ``…/alive`` while the control loop does not beat, declare it again when it does."""
+        limit = max(BEAT_LIMIT, 3 * self.core.period)
+        withdrawn = False
+        while not self._beat_stop.wait(0.05):
+            zio = self._zio
+            if zio is None:
+                return
+            stalled = time.monotonic() - self._control_beat > limit
+            if stalled and not withdrawn:
+                log.error("control loop has not run for %.1f s: %s withdrawn", limit, zio.key("alive"))
+                zio.withdraw_alive()
+                withdrawn = True
+            elif not stalled and withdrawn and not self._closed:
+                log.warning("control loop runs again: %s declared", zio.key("alive"))
+                zio.declare_alive()
+                withdrawn = False
 
     async def _supervise(self) -> None:
         """Every task of the running bridge, in one TaskGroup: one that dies takes the others with it (run()
@@ -220,6 +332,12 @@ class Bridge:
             return
         self._closed = True
         self._stop.set()
+        log.info("shutting down (state %s%s)", self.core.state.value,
+                 f", last error: {self.core.last_error}" if self.core.last_error else "")
+        self._beat_stop.set()
+        if self._beat_thread is not None:
+            await asyncio.to_thread(self._beat_thread.join, 1.0)
+            self._beat_thread = None
         if self._supervisor is not None:  # every task, the link's reconnect loop included, ends here
             self._supervisor.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
@@ -237,6 +355,9 @@ class Bridge:
             self._publisher.close()
             self._publisher = None
             await asyncio.sleep(0.1)  # let Zenoh flush the undeclarations: peers see the token go
+        elif self._zio is not None:  # refused or failed before the key space was declared
+            self._zio.close()
+        self._zio = None
         if self._session is not None:
             session, self._session = self._session, None
             with contextlib.suppress(Exception):  # a stuck close must not keep the daemon alive
@@ -246,6 +367,8 @@ class Bridge:
             fw, self.firmware = self.firmware, None
             await fw.__aexit__(None, None, None)
         self.notifier.close()
+        log.info("stopped: %d poses, %d commands, %d faults", self.core.counters.poses,
+                 self.core.counters.commands, self.core.counters.faults)
 
     # ------------------------------------------------------------------ the bus link
     def _open_link(self) -> None:
@@ -309,15 +432,39 @@ class Bridge:
             else:
                 self._pose_pending = steps[-1]
 
-    def _on_cmd_vel(self, item: tuple[bytes, str, bool, float]) -> None:
-        payload, encoding, _delete, t = item
+    def _take_counts(self) -> None:
         if self._cmd_slot is not None:
-            self.core.counters.stale_commands = self._cmd_slot.replaced
-        if self.core.on_cmd_vel(payload, encoding, t).wake:
+            for name, n in self._cmd_slot.take_counts().items():
+                self.core.count(name, n)
+
+    def _on_commands(self, items: list[tuple[Any, float]]) -> None:
+        """The newest valid command of each publisher since the last delivery, in arrival order."""
+        self._take_counts()
+        now, take, wake = time.monotonic(), self.core.take, False
+        for verdict, born in items:
+            wake = take(verdict, born, now).wake or wake
+        if wake:
             self._wake.set()
 
-    def _on_estop(self, payload: bytes, encoding: str, delete: bool) -> None:
-        self._send(self.core.on_estop(payload, encoding, delete))
+    def _on_estop(self, engage: bool, last: messages.EstopAction) -> None:
+        """E-stop samples since the last delivery: engaged (frames at once, then the file, then the ack),
+        then cleared if a clear came last (written first, then applied)."""
+        core = self.core
+        if self._estop_slot is not None:
+            core.counters.estop_samples = self._estop_slot.samples
+        if engage:
+            self._send(core.on_estop_action(messages.EstopAction.ENGAGE))
+            self._persist()
+        if last is messages.EstopAction.CLEAR:  # (it also clears latched slip stops, engaged or not)
+            sf = self.state_file
+            if sf is not None and (core.estop or self._saved_estop is not False):
+                try:
+                    sf.save(state_file.Persisted(estop=False))
+                    self._saved_estop = False
+                except OSError as exc:  # the clear goes on: a restart would come up engaged (the safe side)
+                    log.error("state file %s: cannot be written (%s)", sf.path, exc)
+            core.on_estop_action(messages.EstopAction.CLEAR)
+        self._refresh_snapshot()
 
     # ------------------------------------------------------------------ data out
     def _send(self, frames: list[can.Message]) -> None:
@@ -345,8 +492,9 @@ class Bridge:
         while True:
             now = time.monotonic()
             self._control_beat = now
-            # the core gets the tick's scheduled time (equal steps for the limiters), an early one its real time
-            self._send(self.core.tick(now if early else next_t))
+            # the core gets the tick's scheduled time (equal steps for the limiters); an early tick, or the
+            # first after a stall, its real time (a stall must not make an old command look young)
+            self._send(self.core.tick(now if early or now - next_t > period else next_t))
             if self.core.revision != self._snapshot_rev:  # a state change: queries see it at once
                 self._refresh_snapshot()
             if not early:
@@ -395,6 +543,7 @@ class Bridge:
             await asyncio.sleep(period)
             now = time.monotonic()
             core = self.core
+            self._take_counts()
             if self._publisher is not None:
                 self._snapshot_rev = core.revision
                 self._publisher.status(messages.encode_json(core.status()), messages.encode_json(core.wheels(now)))

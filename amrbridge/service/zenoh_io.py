@@ -9,9 +9,13 @@ Key space under the prefix (default ``amr/<robot name>``)::
     …/cmd_vel  in         JSON {"vx","vy","wz"} or CDR geometry_msgs/msg/Twist
     …/estop    in         any sample engages the latched e-stop; only {"clear": true} clears it
     …/config   query      the effective configuration as JSON
-    …/alive    liveliness present while the service runs
+    …/alive    liveliness present while the service runs and its control loop beats (one per robot name:
+                          a second bridge with the same name refuses to start)
 
-Callbacks run on Zenoh's threads: they copy the bytes and hand them to the loop, nothing else.
+Callbacks run on Zenoh's threads: they copy the bytes and hand them over, nothing else. With ``stamps=True``
+the two input handlers also get when the sample was sent [s since the epoch] by its Zenoh timestamp (None
+when the publisher's session does not stamp: ``timestamping/enabled``) and its source (the stamping
+session's id, else None).
 """
 
 from __future__ import annotations
@@ -28,6 +32,15 @@ log = logging.getLogger(__name__)
 KEYS = ("pose", "odom", "wheels", "status", "cmd_vel", "estop", "config", "alive")
 
 
+def sample_stamp(sample: zenoh.Sample) -> tuple[float | None, str | None]:
+    """(sent [s since the epoch], source id) of a sample from its Zenoh timestamp; (None, None) unstamped."""
+    ts = sample.timestamp
+    if ts is None:
+        return None, None
+    ntp = ts.get_time_as_ntp64()  # NTP64 on the Unix epoch: 32 bits of seconds, 32 of fraction
+    return (ntp >> 32) + (ntp & 0xFFFFFFFF) / 4294967296.0, str(ts.get_id())
+
+
 class ZenohEndpoints:
     """Everything the bridge declares on one session; ``close()`` undeclares in reverse, twice is safe."""
 
@@ -42,13 +55,13 @@ class ZenohEndpoints:
         self.odom_matched = False
         self.wheels: Any = None
         self.status: Any = None
+        self._alive: Any = None
 
     def key(self, name: str) -> str:
         return f"{self.prefix}/{name}"
 
-    def declare(self, *, on_cmd_vel: Callable[[bytes, str, bool], None],
-                on_estop: Callable[[bytes, str, bool], None],
-                status_reply: Callable[[], bytes], config_reply: Callable[[], bytes]) -> None:
+    def declare(self, *, on_cmd_vel: Callable[..., None], on_estop: Callable[..., None],
+                status_reply: Callable[[], bytes], config_reply: Callable[[], bytes], stamps: bool = False) -> None:
         s = self.session
         json_enc = zenoh.Encoding.APPLICATION_JSON
         self.pose = self._keep(s.declare_publisher(self.key("pose"), encoding=json_enc))
@@ -61,10 +74,17 @@ class ZenohEndpoints:
             self._keep(pub.declare_matching_listener(on_match))
             setattr(self, name, bool(pub.matching_status.matching))
 
-        def sample_cb(handler: Callable[[bytes, str, bool], None]) -> Callable[[zenoh.Sample], None]:
-            def cb(sample: zenoh.Sample) -> None:  # Zenoh thread: copy and hand over only
+        def sample_cb(handler: Callable[..., None]) -> Callable[[zenoh.Sample], None]:
+            if stamps:
+                def cb(sample: zenoh.Sample) -> None:  # Zenoh thread: copy and hand over only
+                    sent, source = sample_stamp(sample)
+                    handler(sample.payload.to_bytes(), str(sample.encoding), sample.kind == zenoh.SampleKind.DELETE,
+                            sent, source)
+                return cb
+
+            def plain(sample: zenoh.Sample) -> None:
                 handler(sample.payload.to_bytes(), str(sample.encoding), sample.kind == zenoh.SampleKind.DELETE)
-            return cb
+            return plain
 
         self._keep(s.declare_subscriber(self.key("cmd_vel"), sample_cb(on_cmd_vel)))
         self._keep(s.declare_subscriber(self.key("estop"), sample_cb(on_estop)))
@@ -79,7 +99,31 @@ class ZenohEndpoints:
 
         self._keep(s.declare_queryable(self.key("status"), replier(status_reply)))
         self._keep(s.declare_queryable(self.key("config"), replier(config_reply)))
-        self._keep(s.liveliness().declare_token(self.key("alive")))
+        self.declare_alive()
+
+    def declare_alive(self) -> None:
+        """The ``…/alive`` token (again, after :meth:`withdraw_alive`)."""
+        if self._alive is None:
+            self._alive = self.session.liveliness().declare_token(self.key("alive"))
+
+    def withdraw_alive(self) -> None:
+        """Undeclare the ``…/alive`` token (the control loop stopped beating); safe from any thread."""
+        token, self._alive = self._alive, None
+        if token is not None:
+            with contextlib.suppress(Exception):
+                token.undeclare()
+
+    def others_alive(self, timeout: float) -> bool:
+        """Whether another session holds this key space's ``…/alive`` token (before declaring ours)."""
+        replies = self.session.liveliness().get(self.key("alive"), timeout=timeout)
+        return any(r.ok is not None for r in replies)
+
+    def query_status(self, timeout: float) -> bytes | None:
+        """One ``…/status`` reply from whoever answers (the other instance), or None."""
+        for r in self.session.get(self.key("status"), timeout=timeout):
+            if r.ok is not None:
+                return r.ok.payload.to_bytes()
+        return None
 
     def _keep(self, entity: Any) -> Any:
         self._declared.append(entity)
@@ -87,6 +131,7 @@ class ZenohEndpoints:
 
     def close(self) -> None:
         """Undeclare everything (liveliness token first: peers see the service go at once)."""
+        self.withdraw_alive()
         while self._declared:
             entity = self._declared.pop()
             with contextlib.suppress(Exception):

@@ -39,6 +39,7 @@ import dataclasses
 import logging
 import math
 import random
+import threading
 import time
 from collections.abc import AsyncIterator, Callable, Mapping
 from dataclasses import dataclass
@@ -511,3 +512,47 @@ def _heartbeat_values(proto: Protocol, wheel: int) -> dict[DriveState, tuple[int
         estop = (idle, ODRIVE_ESTOP_REQUESTED if proto.profile == "odrive" else 1)
     return {DriveState.ENABLED: (enabled, 0), DriveState.DISABLED: (idle, 0), DriveState.TIMEOUT: (idle, 0),
             DriveState.ESTOP: estop}
+
+
+class FirmwareThread:
+    """A :class:`Firmware` on its own thread with its own event loop (``Bridge(simulate=True)``, the embedded
+    default): a stall of the caller's loop does not stall the drives, as on a real robot. The same async
+    context manager; every other attribute (``truth_pose``, ``truth_twist``, ``plant``, ``stats()``) is the
+    firmware's, read across threads (plain attribute reads)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        self.firmware = Firmware(*args, **kwargs)
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.__dict__["firmware"], name)
+
+    def __setattr__(self, name: str, value: Any) -> None:  # fw.plant.faults = …, fw.link_faults = … reach it
+        if name in ("firmware", "_loop", "_thread"):
+            object.__setattr__(self, name, value)
+        else:
+            setattr(self.firmware, name, value)
+
+    async def __aenter__(self) -> FirmwareThread:
+        loop = self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=loop.run_forever, name="sim-firmware", daemon=True)
+        self._thread.start()
+        try:
+            await asyncio.wrap_future(asyncio.run_coroutine_threadsafe(self.firmware.start(), loop))
+        except BaseException:
+            await self.__aexit__(None, None, None)
+            raise
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        loop, thread, self._loop, self._thread = self._loop, self._thread, None, None
+        if loop is None or thread is None:
+            return
+        try:
+            await asyncio.wrap_future(asyncio.run_coroutine_threadsafe(self.firmware.stop(), loop))
+        finally:
+            loop.call_soon_threadsafe(loop.stop)
+            await asyncio.to_thread(thread.join, 5.0)
+            if not thread.is_alive():
+                loop.close()
