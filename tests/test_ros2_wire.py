@@ -90,7 +90,7 @@ def twist_stamped(vx: float, vy: float, wz: float) -> bytes:
     vec = t["geometry_msgs/msg/Vector3"]
     now = time.time()
     msg = t["geometry_msgs/msg/TwistStamped"](
-        header=t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=int(now), nanosec=0),
+        header=t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=int(now), nanosec=int(now % 1 * 1e9)),
                                         frame_id="base_link"),
         twist=t["geometry_msgs/msg/Twist"](linear=vec(x=vx, y=vy, z=0.0), angular=vec(x=0.0, y=0.0, z=wz)))
     return bytes(TS.serialize_cdr(msg, "geometry_msgs/msg/TwistStamped"))

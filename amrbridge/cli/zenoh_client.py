@@ -96,7 +96,14 @@ def endpoints_label(args: argparse.Namespace) -> str:
 # --------------------------------------------------------------------------- session
 
 def client_config(args: argparse.Namespace) -> Any:
-    """The ``zenoh.Config`` for the flags: client mode, listen nowhere, loopback connect, no multicast."""
+    """The ``zenoh.Config`` for the flags: client mode, listen nowhere, loopback connect, no multicast; every
+    sample timestamped (the bridge judges a command's age by its timestamp, not by when it arrives)."""
+    config = _client_config(args)
+    config.insert_json5("timestamping/enabled", "true")
+    return config
+
+
+def _client_config(args: argparse.Namespace) -> Any:
     from amrbridge.transport import ZenohSettings, build_config, loopback_config
 
     if args.zenoh_config is None:
