@@ -22,8 +22,9 @@ def test_round_trip_and_no_temporary_file_left(tmp_path):
     assert os.listdir(sf.path.parent) == ["state.json"]
 
 
-@pytest.mark.parametrize("content", [b"", b"{", b"\xff\xfe", b"[]", b'{"estop": false}', b'{"version": 2, "estop": false}',
-                                     b'{"version": 1, "estop": "no"}', b'{"version": 1}'])
+@pytest.mark.parametrize("content", [b"", b"{", b"\xff\xfe", b"[]", b'{"estop": false}',
+                                     b'{"version": 2, "estop": false}', b'{"version": 1, "estop": "no"}',
+                                     b'{"version": 1}'])
 def test_a_corrupt_or_foreign_file_counts_as_engaged_and_is_named(tmp_path, content):
     path = tmp_path / "state.json"
     path.write_bytes(content)

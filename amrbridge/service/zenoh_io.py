@@ -34,11 +34,13 @@ KEYS = ("pose", "odom", "wheels", "status", "cmd_vel", "estop", "config", "alive
 
 def sample_stamp(sample: zenoh.Sample) -> tuple[float | None, str | None]:
     """(sent [s since the epoch], source id) of a sample from its Zenoh timestamp; (None, None) unstamped."""
-    ts = sample.timestamp
-    if ts is None:
+    try:
+        ts = sample.timestamp
+        if ts is None:
+            return None, None
+        return ts.get_time_as_ntp64().as_secs_f64(), str(ts.get_id())  # NTP64 on the Unix epoch
+    except Exception:  # noqa: BLE001 - a stamp we cannot read is no stamp; the sample still counts
         return None, None
-    ntp = ts.get_time_as_ntp64()  # NTP64 on the Unix epoch: 32 bits of seconds, 32 of fraction
-    return (ntp >> 32) + (ntp & 0xFFFFFFFF) / 4294967296.0, str(ts.get_id())
 
 
 class ZenohEndpoints:
