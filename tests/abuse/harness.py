@@ -67,7 +67,15 @@ class Peer:
         config = loopback_config("client", connect=[f"tcp/127.0.0.1:{port}"])
         if stamped:
             config.insert_json5("timestamping/enabled", "true")
-        self.session = zenoh.open(config)
+        deadline = time.monotonic() + 60  # a daemon that is still starting: connect again until it listens
+        while True:
+            try:
+                self.session = zenoh.open(config)
+                break
+            except zenoh.ZError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
         self.prefix = prefix
         self.cmd = self.session.declare_publisher(f"{prefix}/cmd_vel", encoding=zenoh.Encoding.APPLICATION_JSON)
         self.estop = self.session.declare_publisher(f"{prefix}/estop", encoding=zenoh.Encoding.APPLICATION_JSON)
