@@ -99,6 +99,7 @@ class Bridge:
         path = state_file.default_path(config.control.state_file)
         self.state_file = None if path is None else state_file.StateFile(path)
         self._saved_estop: bool | None = None  # what the state file says (None: not read or not written yet)
+        self._kept: dict[str, Any] = {}  # the file's other keys (a newer version's), written back as they were
         self._zio: Any = None
         self._beat_stop = threading.Event()
         self._beat_thread: threading.Thread | None = None
@@ -227,6 +228,7 @@ class Bridge:
             return
         loaded = self.state_file.load()
         self._saved_estop = loaded.state.estop if loaded.problem is None else None
+        self._kept = loaded.state.extra
         if loaded.state.estop:
             self.core.restore_estop(loaded.problem)
             log.warning("e-stop restored from %s: engaged until {\"clear\": true}", self.state_file.path)
@@ -237,7 +239,7 @@ class Bridge:
         if sf is None or estop == self._saved_estop:
             return
         try:
-            sf.save(state_file.Persisted(estop=estop))
+            sf.save(state_file.Persisted(estop=estop, extra=self._kept))
         except OSError as exc:
             detail = f"state file {sf.path}: cannot be written ({exc}): the e-stop will not survive a restart"
             log.error("%s", detail)
@@ -459,7 +461,7 @@ class Bridge:
             sf = self.state_file
             if sf is not None and (core.estop or self._saved_estop is not False):
                 try:
-                    sf.save(state_file.Persisted(estop=False))
+                    sf.save(state_file.Persisted(estop=False, extra=self._kept))
                     self._saved_estop = False
                 except OSError as exc:  # the clear goes on: a restart would come up engaged (the safe side)
                     log.error("state file %s: cannot be written (%s)", sf.path, exc)
