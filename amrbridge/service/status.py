@@ -63,7 +63,7 @@ class FaultKey:
 @dataclass
 class FaultRecord:
     """One fault in …/status ``fault_history``: raised at ``start``, cleared at ``end`` (None: still raised);
-    times are the bridge's monotonic clock [s] (``now`` in the status document is the same clock)."""
+    times are the bridge's monotonic clock [s]: their order and differences mean something, not their origin."""
 
     fault: str  # kind:name
     reason: str
