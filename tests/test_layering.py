@@ -68,6 +68,8 @@ KNOWN: dict[str, str] = {
     "amrbridge.can.fastdecode": _VIA_CAN_PACKAGE,
     "amrbridge.feedback": "amrbridge.feedback.pipeline → " + _VIA_CAN_PACKAGE,
     "amrbridge.feedback.pipeline": _VIA_CAN_PACKAGE,
+    "amrbridge.service.core": "amrbridge.can.protocol (EXT_FLAG, FrameError, Protocol) and amrbridge.feedback → "
+                              + _VIA_CAN_PACKAGE,
 }
 
 # Runs in the fresh interpreter: argv[1] the module, argv[2] the forbidden top-level names (JSON).

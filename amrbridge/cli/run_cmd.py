@@ -10,6 +10,8 @@ import sys
 
 from amrbridge.cli.common import add_config_argument, config_of
 
+log = logging.getLogger("amrbridge.run")
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_argument(p)
@@ -30,8 +32,13 @@ async def serve(args: argparse.Namespace) -> int:
 
     bridge = Bridge(cfg, simulate=simulate, status_line=None if args.quiet else line)
     loop = asyncio.get_running_loop()
+
+    def on_signal(sig: signal.Signals) -> None:  # the journal says why the service went (at the default level)
+        log.warning("%s: shutting down (state %s)", sig.name, bridge.state.value)
+        bridge.stop()
+
     for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, bridge.stop)
+        loop.add_signal_handler(sig, on_signal, sig)
     async with bridge:
         if not args.quiet:
             print(f"amrbridge: {cfg.drive.type.value} robot '{cfg.robot.name}' on {cfg.can.interface}:"
@@ -39,6 +46,7 @@ async def serve(args: argparse.Namespace) -> int:
                   f"zenoh {cfg.zenoh.mode} {', '.join(cfg.zenoh.listen) or '-'}, keys {cfg.key_prefix}/*; "
                   f"Ctrl-C to stop", flush=True)
         await bridge.run()
+    log.warning("stopped: zero setpoints sent, Zenoh and the bus closed")
     return 0
 
 
