@@ -12,6 +12,7 @@ import math
 import struct
 import threading
 import time
+from collections.abc import Callable
 
 import pytest
 import zenoh
@@ -90,8 +91,8 @@ def twist_stamped(vx: float, vy: float, wz: float) -> bytes:
     vec = t["geometry_msgs/msg/Vector3"]
     now = time.time()
     msg = t["geometry_msgs/msg/TwistStamped"](
-        header=t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=int(now), nanosec=int(now % 1 * 1e9)),
-                                        frame_id="base_link"),
+        header=t["std_msgs/msg/Header"](
+            stamp=t["builtin_interfaces/msg/Time"](sec=int(now), nanosec=int(now % 1 * 1e9)), frame_id="base_link"),
         twist=t["geometry_msgs/msg/Twist"](linear=vec(x=vx, y=vy, z=0.0), angular=vec(x=0.0, y=0.0, z=wz)))
     return bytes(TS.serialize_cdr(msg, "geometry_msgs/msg/TwistStamped"))
 
@@ -100,10 +101,11 @@ def twist(vx: float, vy: float, wz: float) -> bytes:
     return b"\x00\x01\x00\x00" + struct.pack("<6d", vx, vy, 0.0, 0.0, 0.0, wz)
 
 
-async def drive(peer: RosPeer, key: str, payload: bytes, seconds: float) -> None:
+async def drive(peer: RosPeer, key: str, payload: bytes | Callable[[], bytes], seconds: float) -> None:
+    """Put ``payload`` every 50 ms (a callable is called each time: a TwistStamped's header stamp is its age)."""
     end = time.monotonic() + seconds
     while time.monotonic() < end:
-        peer.put(key, payload)
+        peer.put(key, payload() if callable(payload) else payload)
         await asyncio.sleep(0.05)
 
 
@@ -122,7 +124,7 @@ async def test_keys_tokens_attachments_and_cdr_as_a_ros_node_sees_them():
             await wait_for(lambda: bridge.state is State.RUNNING, 15, "running")
             (zid,) = [str(z) for z in peer.session.info.routers_zid()]
             tokens = await asyncio.to_thread(peer.tokens)
-            await drive(peer, CMD_STAMPED, twist_stamped(0.4, 0.0, 0.6), 1.5)  # a ROS node turning the robot
+            await drive(peer, CMD_STAMPED, lambda: twist_stamped(0.4, 0.0, 0.6), 1.5)  # a ROS node turning the robot
             await wait_for(lambda: at_rest(bridge), 15, "the robot at rest")
             n = {k: peer.count(k) for k in KEYS}
             await wait_for(lambda: all(peer.count(k) > n[k] + 5 for k in KEYS), 10, "samples at rest")

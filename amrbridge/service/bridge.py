@@ -489,14 +489,17 @@ class Bridge:
     # ------------------------------------------------------------------ tasks
     async def _control_loop(self) -> None:
         period = self.core.period
+        # a tick later than this is a stall: the core gets the real time, so an old command cannot look young
+        # (a tick late by less keeps its scheduled time: equal steps for the limiters)
+        stall = max(period, self.config.control.cmd_vel_timeout)
         next_t = time.monotonic()
         early = False  # this tick was woken by a fresh command, between two scheduled ones
         while True:
             now = time.monotonic()
             self._control_beat = now
             # the core gets the tick's scheduled time (equal steps for the limiters); an early tick, or the
-            # first after a stall, its real time (a stall must not make an old command look young)
-            self._send(self.core.tick(now if early or now - next_t > period else next_t))
+            # first after a stall, its real time
+            self._send(self.core.tick(now if early or now - next_t > stall else next_t))
             if self.core.revision != self._snapshot_rev:  # a state change: queries see it at once
                 self._refresh_snapshot()
             if not early:
