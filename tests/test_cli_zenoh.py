@@ -141,8 +141,9 @@ def test_cmd_json_stream_then_zero(bridge, capsys):
                          "--vx", "0.25", "--vy", "-0.1", "--wz", "0.5", "--for", "0.5", "--rate", "40")
     elapsed = time.monotonic() - t0
     assert code == 0, err
-    assert err == ""
+    assert err == "warning: no verdict: nothing answered …/status\n"  # the stand-in answers no …/status
     summary = json.loads(out)
+    assert summary["verdict"]["outcome"] == "unknown"
     assert summary["key"] == f"{PREFIX}/cmd_vel" and summary["encoding"] == "application/json"
     assert summary["zero"] is True and summary["interrupted"] is False and summary["matched"] is True
     assert wait_until(lambda: len(bridge.commands()) >= summary["sent"] + 1)
@@ -180,8 +181,11 @@ def test_cmd_cdr_robot_flag(bridge, capsys):
 def test_estop_flags(bridge, capsys, flag, action, payload):
     code, out, err = run(capsys, "cmd", "--connect", bridge.endpoint, "--prefix", PREFIX, flag)
     assert code == 0, err
-    assert json.loads(out) == {"key": f"{PREFIX}/estop", "encoding": "application/json", "payload": payload,
-                               "matched": True}
+    summary = json.loads(out)
+    assert summary["verdict"]["outcome"] == "unknown"  # the stand-in answers no …/status
+    del summary["verdict"]
+    assert summary == {"key": f"{PREFIX}/estop", "encoding": "application/json", "payload": payload,
+                       "matched": True}
     assert wait_until(lambda: bridge.on(f"{PREFIX}/estop"))
     time.sleep(0.05)
     samples = bridge.on(f"{PREFIX}/estop")
@@ -192,11 +196,14 @@ def test_estop_flags(bridge, capsys, flag, action, payload):
     assert bridge.on(f"{PREFIX}/cmd_vel") == []
 
 
-@pytest.mark.parametrize("extra", [["--for", "0.1"], ["--estop"]])
-def test_cmd_warns_when_nothing_subscribes(bridge, capsys, extra):
+@pytest.mark.parametrize("extra, code_expected", [
+    (["--for", "0.1"], 1), (["--estop"], 1),
+    (["--for", "0.1", "--allow-unmatched"], 0), (["--estop", "--allow-unmatched"], 0)])
+def test_cmd_warns_when_nothing_subscribes(bridge, capsys, extra, code_expected):
     code, out, err = run(capsys, "cmd", "--connect", bridge.endpoint, "--prefix", "zz/nobody", *extra)
-    assert code == 0
+    assert code == code_expected
     assert json.loads(out)["matched"] is False
+    assert json.loads(out)["verdict"]["outcome"] == "unmatched"
     assert err.startswith("warning: nothing subscribes to zz/nobody/") and err.count("\n") == 1
 
 
@@ -332,7 +339,8 @@ def test_table_and_frame():
     ["cmd", "--prefix", "amr//r1"],
     ["cmd", "--robot", "r/1"],
     ["cmd", "--robot", "r1", "--prefix", "amr/r1"],
-    ["cmd", "--connect", "tcp/10.1.2.3:7447"],
+    ["cmd", "--connect", "tcp/10.1.2.3"],
+    ["cmd", "--connect", "bogus/10.1.2.3:7447"],
     ["cmd", "--connect", "tcp/127.0.0.1:0"],
     ["cmd", "--estop", "--clear-estop"],
     ["cmd", "--estop", "--vx", "0.1"],

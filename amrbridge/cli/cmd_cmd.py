@@ -8,8 +8,10 @@
 
 Samples go out on a fixed grid ``start + k/rate`` (loop.time(), no drift), ``ceil(rate × for)`` of them;
 the zero follows at ``start + for``. Ctrl-C (SIGINT) or SIGTERM stops early: the zero is still sent, exit 0.
-On success one JSON line on stdout summarizes what was sent; ``"matched": false`` (and a warning line on
-stderr, exit still 0) says that no subscriber was known for the key: nobody heard it.
+One JSON line on stdout summarizes what was sent and the bridge's verdict, read from its ``…/status``
+counters before and after (:class:`amrbridge.client.Verdict`): ``accepted`` (exit 0), ``refused`` by reason,
+``bad``, ``estop`` (exit 1 with one line on stderr saying why), ``unmatched`` (nobody subscribed: a warning,
+exit 1, or 0 with ``--allow-unmatched``), ``unknown`` (nothing answers ``…/status``: a warning, exit 0).
 """
 
 from __future__ import annotations
@@ -19,16 +21,21 @@ import asyncio
 import contextlib
 import math
 import sys
+from typing import TYPE_CHECKING, Any
 
 from amrbridge.cli.common import finite_float, positive_float, print_json
-from amrbridge.cli.zenoh_client import Declared, add_session_arguments, open_client, prefix_of, run, stop_on_signals
+from amrbridge.cli.zenoh_client import add_session_arguments, prefix_of, run, stop_on_signals
+
+if TYPE_CHECKING:
+    from amrbridge.client import Verdict
 
 DEFAULT_RATE = 20.0
 DEFAULT_FOR = 1.0
 MAX_RATE = 1000.0
 ESTOP_PAYLOAD = {"estop": True}  # any sample engages the bridge's latched e-stop
 CLEAR_PAYLOAD = {"clear": True}  # the only payload that clears it
-MATCH_WAIT = 0.5  # s: after an e-stop sample, how long to wait to learn whether anything subscribes
+MATCH_WAIT = 0.5  # s: how long to wait to learn whether anything subscribes
+STATUS_WAIT = 1.0  # s: the …/status query before the first command
 
 
 def rate_hz(text: str) -> float:
@@ -49,6 +56,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"samples per second, 0 < HZ <= {MAX_RATE:g} (default {DEFAULT_RATE:g})")
     p.add_argument("--cdr", action="store_true",
                    help="send geometry_msgs/msg/Twist CDR (application/cdr) instead of JSON")
+    p.add_argument("--allow-unmatched", action="store_true",
+                   help="exit 0 even when nothing subscribes (default: exit 1)")
     stop = p.add_mutually_exclusive_group()
     stop.add_argument("--estop", action="store_true", help="publish one e-stop sample and exit")
     stop.add_argument("--clear-estop", action="store_true", help='publish {"clear": true} on …/estop and exit')
@@ -68,52 +77,68 @@ def main(args: argparse.Namespace) -> int:
     return run(_stream(args))
 
 
-async def _estop(args: argparse.Namespace) -> int:
-    import zenoh
+def _client(args: argparse.Namespace) -> Any:
+    from amrbridge.client import RobotClient
 
-    from amrbridge.messages import encode_json
+    return RobotClient(list(args.connect or ()), prefix=prefix_of(args), zenoh_config=args.zenoh_config,
+                       warn=lambda m: print(f"warning: {m}", file=sys.stderr, flush=True))
 
-    body = ESTOP_PAYLOAD if args.estop else CLEAR_PAYLOAD
-    key = f"{prefix_of(args)}/estop"
-    loop = asyncio.get_running_loop()
-    out = Declared(await asyncio.to_thread(open_client, args))
-    try:
-        pub = out.keep(out.session.declare_publisher(
-            key, encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=zenoh.CongestionControl.BLOCK,
-            priority=zenoh.Priority.REAL_TIME, express=True))
-        pub.put(encode_json(body))  # first, without waiting for anything
-        deadline = loop.time() + MATCH_WAIT
-        while not (matched := pub.matching_status.matching) and loop.time() < deadline:
-            await asyncio.sleep(0.005)  # only to report whether anyone subscribes; the sample is out
-    finally:
-        out.close()
-    print_json({"key": key, "encoding": "application/json", "payload": body, "matched": matched})
-    if not matched:
-        _warn_unmatched(key)
+
+def _report(summary: dict[str, Any], verdict: Verdict, args: argparse.Namespace, key: str) -> int:
+    """The summary line, the verdict on stderr when it is not a plain success; exit 1 when nothing was
+    accepted or nobody subscribed (unless --allow-unmatched)."""
+    print_json({**summary, "matched": verdict.outcome != "unmatched", "verdict": verdict.as_dict()})
+    if verdict.outcome == "unmatched":
+        print(f"warning: nothing subscribes to {key} (bridge not running, another prefix, or an ACL hides it)",
+              file=sys.stderr, flush=True)
+        return 0 if args.allow_unmatched else 1
+    if verdict.outcome == "unknown":
+        print(f"warning: {verdict.describe()}", file=sys.stderr, flush=True)
+        return 0
+    if not verdict.ok:
+        print(f"error: {verdict.describe()}", file=sys.stderr, flush=True)
+        return 1
     return 0
 
 
-def _warn_unmatched(key: str) -> None:
-    print(f"warning: nothing subscribes to {key} (bridge not running, another prefix, or an ACL hides it)",
-          file=sys.stderr, flush=True)
+async def _estop(args: argparse.Namespace) -> int:
+    from amrbridge.client import Verdict
+
+    body = ESTOP_PAYLOAD if args.estop else CLEAR_PAYLOAD
+    async with _client(args) as robot:
+        key = robot.key("estop")
+        await (robot.estop() if args.estop else robot.clear_estop())  # first, without waiting for anything
+        matched = await robot.matched("estop", MATCH_WAIT)
+        after = await robot.status() if matched else None
+    summary = {"key": key, "encoding": "application/json", "payload": body}
+    if not matched:
+        return _report(summary, Verdict.between(None, None, 0, matched=False), args, key)
+    estopped = bool(after and ((after.get("checks") or {}).get("estop") or after.get("state") == "estop"))
+    state = None if after is None else after.get("state")
+    outcome = "unknown" if after is None else ("estop" if estopped else "accepted")
+    verdict = Verdict(outcome, 0, state=state, state_reason=None if after is None else after.get("state_reason"))
+    print_json({**summary, "matched": True, "verdict": verdict.as_dict()})
+    if after is None:
+        print(f"warning: {verdict.describe()}", file=sys.stderr, flush=True)
+    elif estopped != bool(args.estop):  # e-stop did not latch, or the clear did not release it
+        print(f"error: the bridge is {state} after the sample", file=sys.stderr, flush=True)
+        return 1
+    return 0
 
 
 async def _stream(args: argparse.Namespace) -> int:
-    import zenoh
-
     from amrbridge.messages import encode_json, encode_twist_cdr
 
     vx, vy, wz = (float(v or 0.0) for v in (args.vx, args.vy, args.wz))
     rate = args.rate or DEFAULT_RATE
     duration = args.duration or DEFAULT_FOR
     if args.cdr:
-        encoding, enc_name = zenoh.Encoding.APPLICATION_CDR, "application/cdr"
+        enc_name = "application/cdr"
         payload, zero = encode_twist_cdr(vx, vy, wz), encode_twist_cdr(0.0, 0.0, 0.0)
     else:
-        encoding, enc_name = zenoh.Encoding.APPLICATION_JSON, "application/json"
+        enc_name = "application/json"
         payload = encode_json({"vx": vx, "vy": vy, "wz": wz})
         zero = encode_json({"vx": 0.0, "vy": 0.0, "wz": 0.0})
-    key = f"{prefix_of(args)}/cmd_vel"
     # ceil with a little slack so that 20 Hz × 1 s is 20 samples, not 21 from float noise
     n = rate * duration - 1e-9
     total = max(1, math.ceil(n)) if math.isfinite(n) else sys.maxsize  # --for 1e308: until Ctrl-C
@@ -123,10 +148,10 @@ async def _stream(args: argparse.Namespace) -> int:
     stop = asyncio.Event()
     sent = 0
     with stop_on_signals(loop, stop):
-        out = Declared(await asyncio.to_thread(open_client, args))
-        try:
-            pub = out.keep(out.session.declare_publisher(
-                key, encoding=encoding, congestion_control=zenoh.CongestionControl.BLOCK))
+        async with _client(args) as robot:
+            key = robot.key("cmd_vel")
+            pub = robot.publisher("cmd_vel", args.cdr)
+            before = await robot.status(STATUS_WAIT) if await robot.matched("cmd_vel", MATCH_WAIT) else None
             start = loop.time()
             end = start + duration
             k = 0
@@ -143,13 +168,9 @@ async def _stream(args: argparse.Namespace) -> int:
                         await asyncio.wait_for(stop.wait(), due - now)
             pub.put(zero)
             elapsed = loop.time() - start
-            matched = pub.matching_status.matching
-        finally:
-            out.close()
-    print_json({"key": key, "encoding": enc_name, "command": {"vx": vx, "vy": vy, "wz": wz}, "rate": rate,
-                "for": duration, "sent": sent, "zero": True, "interrupted": stop.is_set(),
-                "elapsed": round(elapsed, 3), "matched": matched})
-    if not matched:
-        _warn_unmatched(key)
-    return 0
-
+            matched = bool(pub.matching_status.matching)
+            verdict = await robot.verdict(before, sent, matched=matched)
+    summary = {"key": key, "encoding": enc_name, "command": {"vx": vx, "vy": vy, "wz": wz}, "rate": rate,
+               "for": duration, "sent": sent, "zero": True, "interrupted": stop.is_set(),
+               "elapsed": round(elapsed, 3)}
+    return _report(summary, verdict, args, key)

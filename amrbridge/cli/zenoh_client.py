@@ -1,6 +1,7 @@
 """The Zenoh side shared by the client CLIs (``amrbridge pose``, ``amrbridge cmd``).
 
-* flags: ``--robot NAME`` | ``--prefix KEY``, ``--connect ENDPOINT`` (repeatable, loopback only),
+* flags: ``--robot NAME`` | ``--prefix KEY``, ``--connect ENDPOINT``
+  (repeatable; a warning when not loopback and unauthenticated),
   ``--zenoh-config FILE`` (the user's own json5, merged through :func:`~amrbridge.transport.build_config`);
 * one client session: client mode, listening nowhere, multicast scouting off (unless the user's file
   turns it on), connecting to ``tcp/127.0.0.1:7447`` unless told otherwise;
@@ -15,7 +16,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import json
 import re
 import signal
 import sys
@@ -24,9 +24,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from amrbridge.client import DEFAULT_CONNECT
 from amrbridge.errors import ConfigError, LinkError
 
-DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 _ROBOT_NAME = re.compile(r"^[A-Za-z0-9_\-]+$")  # the same rule as robot.name in the YAML
 _RUST_LOCATION = re.compile(r"\s+at \S+\.rs:\d+\.?")
 
@@ -50,15 +50,15 @@ def key_prefix(text: str) -> str:
         raise argparse.ArgumentTypeError(exc.reason) from None
 
 
-def loopback_endpoint(text: str) -> str:
-    """argparse type for ``--connect``: ``tcp/127.0.0.1:PORT``-style endpoints only (loopback, no port 0)."""
-    from amrbridge.transport import loopback_config
+def endpoint(text: str) -> str:
+    """argparse type for ``--connect``: any well-formed endpoint (not port 0); a non-loopback one without
+    authentication gets a warning when the session opens (:func:`amrbridge.client.client_config`)."""
+    from amrbridge.transport.zenoh_config import parse_endpoint
 
     try:
-        loopback_config("client", connect=[text])
+        return parse_endpoint(text, path="--connect", listen=False)
     except ConfigError as exc:
         raise argparse.ArgumentTypeError(exc.reason) from None
-    return text
 
 
 def existing_file(text: str) -> Path:
@@ -74,9 +74,9 @@ def add_session_arguments(p: argparse.ArgumentParser) -> None:
                      help="robot name; keys are amr/NAME/… (default r1)")
     who.add_argument("--prefix", type=key_prefix, default=None, metavar="KEY",
                      help="key prefix of the bridge, e.g. amr/r1 (instead of --robot)")
-    p.add_argument("--connect", type=loopback_endpoint, action="append", default=None, metavar="ENDPOINT",
-                   help=f"router/bridge endpoint on loopback, repeatable (default {DEFAULT_CONNECT}; "
-                        "with --zenoh-config: the file's connect endpoints)")
+    p.add_argument("--connect", type=endpoint, action="append", default=None, metavar="ENDPOINT",
+                   help=f"router/bridge endpoint, repeatable (default {DEFAULT_CONNECT}; with --zenoh-config: "
+                        "the file's connect endpoints); not loopback and no authentication: a warning")
     p.add_argument("--zenoh-config", type=existing_file, default=None, metavar="FILE",
                    help="your own zenoh json5 config (mode is forced to client, listen to none)")
 
@@ -96,25 +96,18 @@ def endpoints_label(args: argparse.Namespace) -> str:
 # --------------------------------------------------------------------------- session
 
 def client_config(args: argparse.Namespace) -> Any:
-    """The ``zenoh.Config`` for the flags: client mode, listen nowhere, loopback connect, no multicast."""
-    from amrbridge.transport import ZenohSettings, build_config, loopback_config
+    """The ``zenoh.Config`` for the flags: client mode, listen nowhere, no multicast (see amrbridge.client)."""
+    from amrbridge.client import client_config as build
 
-    if args.zenoh_config is None:
-        return loopback_config("client", connect=list(args.connect or [DEFAULT_CONNECT]))
-    explicit = {"mode", "listen"} | ({"connect"} if args.connect else set())
-    settings = ZenohSettings(mode="client", listen=(), connect=tuple(args.connect or ()),
-                             config_file=args.zenoh_config, explicit=frozenset(explicit))
-    config = build_config(settings)  # multicast stays off unless the user's file switches it on
-    if json.loads(config.get_json("connect/endpoints")) in ([], None, {}):
-        config.insert_json5("connect/endpoints", json.dumps([DEFAULT_CONNECT]))
-    return config
+    return build(list(args.connect or ()), args.zenoh_config,
+                 lambda m: print(f"warning: {m}", file=sys.stderr, flush=True))
 
 
 def open_client(args: argparse.Namespace) -> Any:
-    """Open the client session (blocking, a few ms); :class:`LinkError` when nothing answers."""
-    from amrbridge.transport import open_session
+    """Open the client session (blocking, a few ms); :class:`LinkError` naming what went wrong."""
+    from amrbridge.client import open_client_session
 
-    return open_session(client_config(args))
+    return open_client_session(client_config(args))
 
 
 @dataclass
