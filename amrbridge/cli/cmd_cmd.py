@@ -35,6 +35,7 @@ MAX_RATE = 1000.0
 ESTOP_PAYLOAD = {"estop": True}  # any sample engages the bridge's latched e-stop
 CLEAR_PAYLOAD = {"clear": True}  # the only payload that clears it
 MATCH_WAIT = 0.5  # s: how long to wait to learn whether anything subscribes
+VERDICT_WAIT = 1.0  # s: how long the bridge's status may take to show the e-stop (or its clearing)
 STATUS_WAIT = 1.0  # s: the …/status query before the first command
 
 
@@ -101,6 +102,10 @@ def _report(summary: dict[str, Any], verdict: Verdict, args: argparse.Namespace,
     return 0
 
 
+def _estopped(status: dict[str, Any] | None) -> bool:
+    return bool(status and ((status.get("checks") or {}).get("estop") or status.get("state") == "estop"))
+
+
 async def _estop(args: argparse.Namespace) -> int:
     from amrbridge.client import Verdict
 
@@ -110,10 +115,15 @@ async def _estop(args: argparse.Namespace) -> int:
         await (robot.estop() if args.estop else robot.clear_estop())  # first, without waiting for anything
         matched = await robot.matched("estop", MATCH_WAIT)
         after = await robot.status() if matched else None
+        deadline = asyncio.get_running_loop().time() + VERDICT_WAIT
+        while after is not None and _estopped(after) != bool(args.estop) \
+                and asyncio.get_running_loop().time() < deadline:  # the snapshot is the loop's: it may lag
+            await asyncio.sleep(0.05)
+            after = await robot.status()
     summary = {"key": key, "encoding": "application/json", "payload": body}
     if not matched:
         return _report(summary, Verdict.between(None, None, 0, matched=False), args, key)
-    estopped = bool(after and ((after.get("checks") or {}).get("estop") or after.get("state") == "estop"))
+    estopped = _estopped(after)
     state = None if after is None else after.get("state")
     outcome = "unknown" if after is None else ("estop" if estopped else "accepted")
     verdict = Verdict(outcome, 0, state=state, state_reason=None if after is None else after.get("state_reason"))
