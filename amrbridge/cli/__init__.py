@@ -33,8 +33,14 @@ class Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> Parser:
-    parser = Parser(prog="amrbridge", description="CAN-bus drive bridge for mobile robots.")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
+    from amrbridge import __version__
+
+    parser = Parser(prog="amrbridge", description="CAN-bus drive bridge for mobile robots.",
+                    epilog="`amrbridge COMMAND --help` for a command's options. Exit codes: 0 ok, 1 the action "
+                           "failed (nothing answered, refused), 2 bad arguments or configuration, "
+                           "3 infeasible (kinematics inverse).")
+    parser.add_argument("--version", action="version", version=f"amrbridge {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser, metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.set_defaults(cli_module=module)
@@ -44,6 +50,9 @@ def build_parser() -> Parser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv:  # bare `amrbridge`: the overview, not an argparse error
+        build_parser().print_help()
+        return 0
     try:
         args = build_parser().parse_args(argv)
         module = importlib.import_module(f"amrbridge.cli.{args.cli_module}")

@@ -13,10 +13,13 @@ from amrbridge.config import Config, Override, load_config
 from amrbridge.errors import ConfigError
 
 
-def add_config_argument(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", "-c", metavar="FILE", default=None,
+def add_config_argument(p: argparse.ArgumentParser, *, suppress: bool = False) -> None:
+    """``-c/--config`` and ``--set``; *suppress*: on a nested subcommand, so that the option works after it as
+    well without its default overwriting what was given before it."""
+    p.add_argument("--config", "-c", metavar="FILE", default=argparse.SUPPRESS if suppress else None,
                    help="robot YAML (default: the embedded differential-drive robot)")
-    p.add_argument("--set", metavar="PATH=VALUE", action="append", default=[], dest="set_values",
+    p.add_argument("--set", metavar="PATH=VALUE", action="append", dest="set_values",
+                   default=argparse.SUPPRESS if suppress else [],
                    help="override one config key, e.g. --set limits.linear.x.max_velocity=0.5 (VALUE is YAML: "
                         "0.5, 90deg, null, [a, b]); repeatable; checked like the file")
 
