@@ -270,6 +270,7 @@ def test_pose_once_timeout(bridge, capsys):
 
 
 def test_pose_live_plain_lines(bridge, publishing, capsys):
+    bridge.entities.append(bridge.session.liveliness().declare_token(f"{PREFIX}/alive"))
     bridge.answer_status(STATUS)  # the state comes from the start-up query: status is never published here
     publishing(("pose", POSE), ("wheels", WHEELS))
     code, out, err = run(capsys, "pose", "--timeout", "2.0", "--connect", bridge.endpoint, "--prefix", PREFIX)
@@ -277,7 +278,7 @@ def test_pose_live_plain_lines(bridge, publishing, capsys):
     lines = out.splitlines()
     assert 2 <= len(lines) <= 14  # ~5 lines a second although the pose comes at 50 Hz (100 in 2 s)
     assert "\x1b" not in out  # not a terminal: no ANSI
-    assert lines[-1] == ("seq=7 x=+1.250 y=-0.500 theta=+0.750rad/+43.0deg vx=+0.200 vy=+0.000 wz=+0.100 "
+    assert lines[-1] == ("link=live seq=7 x=+1.250 y=-0.500 theta=+0.750rad/+43.0deg vx=+0.200 vy=+0.000 wz=+0.100 "
                          'state=running last_error="feedback lost on left" '
                          "wheels=left:+1.500/+12.250,right:+1.750/+12.500")
 
@@ -289,7 +290,7 @@ def test_pose_sigint_exits_0(bridge, publishing):
                             text=True, env={**os.environ, "TERM": "dumb"})
     try:
         first = proc.stdout.readline()  # blocks until the first plain line
-        assert first.startswith("seq=7 ")
+        assert "seq=7 " in first
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=10)
     finally:
@@ -306,6 +307,7 @@ def test_table_and_frame():
     lines = pose_cmd.table_lines(view, PREFIX, "tcp/127.0.0.1:7447")
     assert any("waiting for amr/t1/pose" in line for line in lines)
     view.on_pose(json.dumps(POSE).encode(), "application/json", False)
+    t[0] = 100.25
     view.on_wheels(json.dumps(WHEELS).encode(), "application/json", False)
     view.on_status_reply(json.dumps(STATUS).encode(), "application/json", False)
     view.on_status_reply(json.dumps({"state": "fault"}).encode(), "application/json", False)  # older: ignored
@@ -316,6 +318,17 @@ def test_table_and_frame():
     assert "running" in text and "feedback lost on left" in text and "e-stop no" in text
     assert "+1.250 m" in text and "+0.750 rad" in text and f"{math.degrees(0.75):+.1f}°" in text
     assert "0.5 s ago" in text and "vx  +0.200 m/s" in text
+    assert "link        live" in text
+    assert "wheels      received 0.2 s ago" in text  # their own age (0.25 s), not the pose's (0.5 s)
+    t[0] = 102.0
+    text = "\n".join(pose_cmd.table_lines(view, PREFIX, "tcp/127.0.0.1:7447"))
+    assert "link        STALE   (no pose for 2.0 s" in text
+    view.on_alive(True)
+    t[0] = 103.0
+    view.on_alive(False)
+    t[0] = 104.5
+    text = "\n".join(pose_cmd.table_lines(view, PREFIX, "tcp/127.0.0.1:7447"))
+    assert "link        OFFLINE   (the bridge's amr/t1/alive token is gone since 1.5 s)" in text
     assert "left" in text and "+12.250" in text and "(2 samples ignored" in text
     frame = pose_cmd.tty_frame(["a", "b"])
     assert frame == "\x1b[Ha\x1b[K\nb\x1b[K\n\x1b[J"

@@ -1,7 +1,10 @@
 """``amrbridge pose``: watch a robot's pose, twist, wheels and state over Zenoh.
 
 Subscribes to ``<prefix>/pose``, ``<prefix>/wheels`` and ``<prefix>/status`` and queries ``<prefix>/status``
-once at start (so the state shows before the bridge's next status sample).
+once at start (so the state shows before the bridge's next status sample). The ``link`` row says ``offline``
+when the bridge's ``<prefix>/alive`` liveliness token goes (or is not there within 2 s of start), ``stale``
+when no pose came for 1 s; the pose and the wheels have their own rows and ages (wheels come at the status
+rate, poses on every odometry step).
 
 * stdout is a terminal: a table redrawn in place (cursor home, clear to end of line/screen) at most
   10 times a second, and at least once a second so that ages keep counting;
@@ -44,6 +47,7 @@ TTY_INTERVAL = 0.1  # s between redraws of the table, at most
 TTY_REFRESH = 1.0  # s: redraw at least this often (ages)
 PLAIN_INTERVAL = 0.2  # s between plain lines, at most (~5/s)
 STATUS_QUERY_TIMEOUT = 2.0  # s
+STALE_AFTER = 1.0  # s without a pose: "stale" (the bridge publishes on every odometry step, ≥ 10 Hz)
 
 HOME, CLEAR_EOL, CLEAR_EOS, CLEAR_SCREEN = "\x1b[H", "\x1b[K", "\x1b[J", "\x1b[2J"
 HIDE_CURSOR, SHOW_CURSOR = "\x1b[?25l", "\x1b[?25h"
@@ -91,6 +95,23 @@ class PoseView:
         self.rx: dict[str, float] = {}
         self.bad = 0  # samples that were not the JSON we expect
         self.dirty = False
+        self.alive: bool | None = None  # the bridge's …/alive liveliness token: None = not heard of yet
+        self.alive_changed: float | None = None
+
+    def on_alive(self, present: bool) -> None:
+        if present != self.alive:
+            self.alive, self.alive_changed = present, self.clock()
+            self.dirty = True
+
+    def link(self) -> str:
+        """``offline`` (the liveliness token went, or never came), ``stale`` (no pose for STALE_AFTER s),
+        ``waiting`` (no pose yet), else ``live``."""
+        if self.alive is False:
+            return "offline"
+        age = self.age("pose")
+        if age is None:
+            return "waiting"
+        return "stale" if age > STALE_AFTER else "live"
 
     def _take(self, name: str, data: bytes, encoding: str, delete: bool, kind: type) -> Any:
         if delete:
@@ -177,7 +198,7 @@ def plain_line(view: PoseView) -> str:
         if w.get("steering") is not None:
             item += f"@{num(w.get('steering'))}"
         wheels.append(item)
-    return (f"seq={_text(p.get('seq'))} x={num(p.get('x'))} y={num(p.get('y'))} "
+    return (f"link={view.link()} seq={_text(p.get('seq'))} x={num(p.get('x'))} y={num(p.get('y'))} "
             f"theta={num(p.get('theta'))}rad/{num(_deg(p.get('theta')), '+.1f')}deg "
             f"vx={num(p.get('vx'))} vy={num(p.get('vy'))} wz={num(p.get('wz'))} "
             f"state={_text(s.get('state'))} last_error={err_text} wheels={','.join(wheels) or '-'}")
@@ -187,6 +208,13 @@ def table_lines(view: PoseView, prefix: str, via: str, unicode: bool = True) -> 
     """The live table, one string per row (no ANSI codes; :func:`tty_frame` adds them)."""
     th, deg = ("θ", "°") if unicode else ("th", " deg")
     lines = [f"amrbridge pose  {prefix}  via {via}    (Ctrl-C to quit)", ""]
+    link = view.link()
+    since = view.age("pose") if link == "stale" else (
+        None if view.alive_changed is None else view.clock() - view.alive_changed)
+    lines.append(f"link        {link.upper() if link in ('offline', 'stale') else link}"
+                 + {"offline": f"   (the bridge's {prefix}/alive token is gone"
+                               + (f" since {num(since, '.1f')} s)" if since is not None else ")"),
+                    "stale": f"   (no pose for {num(since, '.1f')} s: the values below are old)"}.get(link, ""))
     s = view.status
     if s is None:
         lines += ["state       waiting for …/status", "last error  -"]
@@ -204,6 +232,9 @@ def table_lines(view: PoseView, prefix: str, via: str, unicode: bool = True) -> 
                   f"twist       vx {num(p.get('vx')):>7} m/s   vy {num(p.get('vy')):>7} m/s   "
                   f"wz {num(p.get('wz')):>7} rad/s"]
     lines.append("")
+    wage = view.age("wheels")
+    lines.append(f"wheels      received {num(wage, '.1f')} s ago (…/wheels comes at control.status_rate, "
+                 "slower than the pose)" if wage is not None else "wheels      -")
     lines.append(f"{'wheel':<14}{'speed rad/s':>12}{'position rad':>14}{'steering rad':>14}{'age s':>8}")
     if not view.wheels:
         lines.append("(waiting for …/wheels)" if view.wheels is None else "(no wheels)")
@@ -271,6 +302,17 @@ async def _once(args: argparse.Namespace) -> int:
     return fail(f"no pose on {key} within {timeout:g} s ({endpoints_label(args)})", 1)
 
 
+def _alive_to_loop(loop: asyncio.AbstractEventLoop, handler: Callable[[bool], None]) -> Callable[[Any], None]:
+    """A liveliness subscriber callback (Zenoh thread): PUT = the token exists, DELETE = it went."""
+    import zenoh
+
+    def cb(sample: Any) -> None:
+        with contextlib.suppress(RuntimeError):
+            loop.call_soon_threadsafe(handler, sample.kind == zenoh.SampleKind.PUT)
+
+    return cb
+
+
 async def _watch(args: argparse.Namespace) -> int:
     loop = asyncio.get_running_loop()
     prefix = prefix_of(args)
@@ -308,6 +350,10 @@ async def _watch(args: argparse.Namespace) -> int:
             for name, handler in (("pose", view.on_pose), ("wheels", view.on_wheels), ("status", view.on_status)):
                 out.keep(s.declare_subscriber(f"{prefix}/{name}", to_loop(loop, handler)))
             s.get(f"{prefix}/status", reply_to_loop(loop, view.on_status_reply), timeout=STATUS_QUERY_TIMEOUT)
+            out.keep(s.liveliness().declare_subscriber(f"{prefix}/alive", _alive_to_loop(loop, view.on_alive),
+                                                       history=True))
+            # a bridge that is not there at start: offline after the liveliness query came back empty
+            loop.call_later(STATUS_QUERY_TIMEOUT, lambda: view.alive is None and view.on_alive(False))
             end = None if args.timeout is None else loop.time() + args.timeout
             last = -math.inf
             if tty:

@@ -80,3 +80,28 @@ async def test_estopped_bridge_says_so(bridge, capsys):
     code, out, err = await cli(capsys, *argv(bridge, "--vx", "0.2", "--for", "0.2"))
     assert code == 0, err
     assert out["verdict"]["outcome"] == "accepted"
+
+
+async def test_pose_goes_offline_when_the_bridge_stops(capsys):
+    """The plain pose lines say live while the bridge runs and offline once its liveliness token is gone
+    (stopping the bridge undeclares it); the clients's own session stays up (a router would, too)."""
+    port = free_port()
+    cfg = test_config(port=port)
+    async with Bridge(cfg, simulate=True) as b:
+        runner = asyncio.create_task(b.run())
+        watch = asyncio.create_task(asyncio.to_thread(
+            main, ["pose", "--timeout", "6", "--connect", f"tcp/127.0.0.1:{port}", "--prefix", cfg.key_prefix]))
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + 4.0
+        while b.counters.poses < 50 and loop.time() < deadline:
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(1.0)  # a few plain lines at ~5 per second
+        b.stop()
+        await runner
+    code = await watch
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    links = [line.split()[0] for line in out.splitlines()]
+    assert "link=live" in links
+    assert links[-1] == "link=offline"
+    assert links.index("link=live") < len(links) - 1
