@@ -136,3 +136,29 @@ def test_analyze_names_castors_and_rank(castor, capsys):
     data = json.loads(out)
     assert data["castors"] == ["rear"] and data["measured"] == ["left", "right"]
     assert data["forward_rank"] == 3 and data["underdetermined"] is False
+
+
+def test_sim_on_the_in_process_bus_warns_loudly(capsys):
+    import uuid
+
+    code, out, err = run(capsys, "sim", "--channel", f"t-{uuid.uuid4().hex[:8]}", "--duration", "0.2")
+    assert code == 0
+    assert err.startswith("warning: can.interface is 'virtual'") and "NO OTHER PROCESS" in err
+    assert "vcan0" in err.splitlines()[0]  # says what to do instead
+
+
+def test_sim_channel_vcan0_means_socketcan(capsys):
+    from amrbridge.cli import sim_cmd
+    from amrbridge.cli.common import config_of
+
+    args = __import__("amrbridge.cli", fromlist=["build_parser"]).build_parser().parse_args(
+        ["sim", "--channel", "vcan0"])
+    given = sim_cmd.overrides(args)
+    assert ("--channel", "can.channel", "vcan0") in given
+    if Path("/sys/class/net/vcan0").exists():
+        pytest.skip("vcan0 exists here: the simulator would run on it")
+    code, out, err = run(capsys, "sim", "--channel", "vcan0", "--duration", "0.2")
+    assert "SocketCAN" in err and "socketcan:vcan0" in err  # it tried SocketCAN, not the virtual bus
+    assert "NO OTHER PROCESS" not in err
+    assert code == 2
+    assert config_of(args).can.interface == "virtual"  # the config itself is unchanged

@@ -10,6 +10,7 @@ import argparse
 import asyncio
 import contextlib
 import math
+import re
 import signal
 import sys
 import time
@@ -26,7 +27,9 @@ if TYPE_CHECKING:
 #: flag → the config key it sets; its value goes through the config loader like the file's (YAML, then the
 #: key's type and rule), so ``--slip-scale -1`` says ``--slip-scale: sim.slip_scale: must be within [0, 10]``.
 FLAGS = {
-    "--channel": ("can.channel", "CAN channel instead of the config's can.channel"),
+    "--interface": ("can.interface", "python-can interface instead of the config's (socketcan for vcan0)"),
+    "--channel": ("can.channel", "CAN channel instead of the config's can.channel (vcan0, can0: on SocketCAN "
+                                 "unless --interface says otherwise)"),
     "--slip-wheel": ("sim.slip_wheel", "fault: this wheel slips"),
     "--slip-scale": ("sim.slip_scale", "ground / own speed of the slipping wheel"),
     "--lock-wheel": ("sim.lock_wheel", "fault: this wheel is locked (skids, encoder reads 0)"),
@@ -60,8 +63,26 @@ def overrides(args: argparse.Namespace) -> list[tuple[str, str, object]]:
             if getattr(args, _dest(flag)) is not None]
 
 
+#: channel names that only exist on SocketCAN: `--channel vcan0` on a virtual-bus config means SocketCAN
+_SOCKETCAN_CHANNEL = re.compile(r"^(v|vx|sl)?can\d+$")
+
+
+def virtual_warning(cfg: Config) -> str:
+    return (f"warning: can.interface is 'virtual' (channel {cfg.can.channel!r}): python-can's in-process bus, "
+            "which NO OTHER PROCESS can reach (not `amrbridge run`, not candump); the simulator talks to nobody. "
+            "For two processes use SocketCAN: --channel vcan0 (or -c config/differential_vcan.yaml), see the "
+            "README's \"Bridge and simulator as two processes\"; `amrbridge run` without --config runs the "
+            "simulator in-process")
+
+
 def main(args: argparse.Namespace) -> int:
     given = overrides(args)
+    channel = args.sim_channel
+    if channel is not None and args.sim_interface is None and _SOCKETCAN_CHANNEL.match(str(channel)):
+        probe = config_of(args, given)
+        if probe.can.interface == "virtual":  # honour --channel vcan0: the name only exists on SocketCAN
+            given.append(("--channel", "can.interface", "socketcan"))
+            print(f"sim: --channel {channel}: SocketCAN (the config's can.interface is virtual)", file=sys.stderr)
     cfg = config_of(args, given)
     try:
         return asyncio.run(_serve(cfg, args))
@@ -81,6 +102,8 @@ async def _serve(cfg: Config, args: argparse.Namespace) -> int:
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):  # not the main thread
             loop.add_signal_handler(sig, stop.set)
     fw = Firmware(cfg)
+    if cfg.can.interface == "virtual":  # after the firmware's own checks: a bad flag stays one line
+        print(virtual_warning(cfg), file=sys.stderr, flush=True)
     try:
         async with fw:
             print(f"sim: {fw.protocol.profile} drives of {cfg.robot.name} on {cfg.can.interface}:{cfg.can.channel}, "
