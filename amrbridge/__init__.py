@@ -5,6 +5,11 @@
     from amrbridge import Bridge, load_config
     async with Bridge(load_config("robot.yaml")) as bridge:
         await bridge.run()
+
+    from amrbridge import RobotClient            # the application side, over Zenoh
+    async with RobotClient("tcp/127.0.0.1:7447", robot="r1") as robot:
+        await robot.command(0.2, 0.0, 0.1)
+        async for pose in robot.poses(): ...
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from amrbridge.errors import (
 __version__ = "0.1.0"
 
 if TYPE_CHECKING:
+    from amrbridge.client import RobotClient, Verdict
     from amrbridge.config import Config, load_config
     from amrbridge.kinematics import DriveModel, DriveType, Wheel, WheelType
     from amrbridge.service import Bridge
@@ -31,6 +37,8 @@ if TYPE_CHECKING:
 _LAZY = {
     "Bridge": "amrbridge.service",
     "Config": "amrbridge.config",
+    "RobotClient": "amrbridge.client",
+    "Verdict": "amrbridge.client",
     "load_config": "amrbridge.config",
     "DriveModel": "amrbridge.kinematics",
     "DriveType": "amrbridge.kinematics",
@@ -57,7 +65,9 @@ __all__ = [
     "LinkError",
     "LinkTimeout",
     "ProtocolError",
+    "RobotClient",
     "SafetyStop",
+    "Verdict",
     "Wheel",
     "WheelType",
     "__version__",
