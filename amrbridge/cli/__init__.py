@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("sim_cmd", "the drive firmware simulator on a CAN bus"),
     "frames": ("frames_cmd", "dry run of the command path: setpoint frames in candump format"),
     "replay": ("replay_cmd", "odometry from a recorded CAN log (candump .log, .asc, .blf)"),
+    "view": ("view_cmd", "live view in Foxglove: pose, path, wheel speeds, status (Foxglove WebSocket server)"),
 }
 
 
