@@ -264,7 +264,7 @@ def test_cli_csv_and_plot(capsys, tmp_path, log_file):
     assert code == 0
     steps = json.loads(out)["steps"]
     lines = csv.read_text().splitlines()
-    assert lines[0] == "t,x,y,theta,vx,vy,wz" and len(lines) == steps + 1
+    assert lines[0] == "t[s],x[m],y[m],theta[rad],vx[m/s],vy[m/s],wz[rad/s]" and len(lines) == steps + 1
     last = [float(v) for v in lines[-1].split(",")]
     data = json.loads(out)
     assert last[1:4] == pytest.approx([data["x"], data["y"], data["theta"]], abs=1e-9)
@@ -313,7 +313,7 @@ def test_cli_directory_and_bad_csv_path(capsys, tmp_path, log_file):
 
 def test_cli_warns_when_no_frame_is_for_this_protocol(capsys, log_file):
     code, out, err = run(capsys, "replay", "-c", CFG / "vesc_differential.yaml", log_file, "-q")
-    assert code == 0 and json.loads(out)["used"] == 0
+    assert code == 1 and json.loads(out)["used"] == 0  # the wrong config for the log: exit 1 (issue 15)
     assert err.startswith("warning: none of the") and "vesc" in err
 
 

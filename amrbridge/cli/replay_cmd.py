@@ -9,14 +9,18 @@ reproduce exactly; ``--exact`` skips it, ``--verbose`` says which path ran and w
     {"x": 1.66, "y": 1.55, "theta": 1.5, "frames": 1503, "steps": 500, "duration": 5.01,
      "used": 1503, "ignored": 0, "bad": {}}
 
-``--csv`` writes the trajectory (``t,x,y,theta,vx,vy,wz``, one row per odometry step), ``--plot`` a PNG of
-the path (needs matplotlib: ``pip install amrbridge[plot]``). A progress bar goes to stderr when it is a
+``--csv`` writes the trajectory (``t[s],x[m],y[m],theta[rad],vx[m/s],vy[m/s],wz[rad/s]``, one row per
+odometry step, t from the log's first frame; ``--csv -``: to stdout, the summary then goes to stderr),
+``--plot`` a PNG of the path with heading arrows and the wheel speeds over time (needs matplotlib:
+``pip install amrbridge[plot]``). Exit 1 with a warning when no frame is for this protocol, or a configured
+wheel never reported (no odometry step: the wrong config for the log). A progress bar goes to stderr when it is a
 terminal (or with ``--progress``), never with ``--quiet``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -71,18 +75,47 @@ def main(args: argparse.Namespace) -> int:
         bar.finish(result.frames)
     if result.frames == 0:
         raise UsageError(f"{path}: no CAN frames in the log (empty, or not a valid {path.suffix} file)")
+    code = 0
     if result.used == 0:
         print(f"warning: none of the {result.frames} frames of {path} is one the protocol of "
               f"{cfg.source} receives ({cfg.protocol.profile}): the pose did not move", file=sys.stderr)
+        code = 1
+    elif result.steps == 0:  # odometry steps on complete sets of feedback: a wheel never reported
+        silent = silent_wheels(path, protocol, cfg.drive.model)
+        print(f"warning: no odometry step: configured wheel(s) {', '.join(silent) or '?'} never reported in "
+              f"{path} (does protocol.wheels of {cfg.source} match the log's node ids?)", file=sys.stderr)
+        code = 1
     if args.csv:
         write_csv(result, args.csv, UsageError)
     if plt is not None:
-        write_plot(result, args.plot, plt, title=f"{cfg.robot.name}: {path.name}", usage_error=UsageError)
-    print_json(result.summary())
-    return 0
+        write_plot(result, args.plot, plt, title=f"{cfg.robot.name}: {path.name}", usage_error=UsageError,
+                   model=cfg.drive.model)
+    if args.csv == "-":  # stdout is the CSV: the summary goes to stderr
+        print(json.dumps(result.summary()), file=sys.stderr)
+    else:
+        print_json(result.summary())
+    return code
 
 
 # ---------------------------------------------------------------------------------------------- input
+def silent_wheels(path: Path, protocol, model) -> list[str]:
+    """The measured wheels no frame of the log decodes for (a second pass, only when no step ran)."""
+    import can
+
+    from amrbridge.can.protocol import FrameError
+
+    heard: set[int] = set()
+    ids = set(protocol.rx_ids)
+    with can.LogReader(path) as reader:
+        for msg in reader:
+            if msg.is_error_frame or msg.is_remote_frame:
+                continue
+            try:
+                if (msg.arbitration_id, msg.is_extended_id) in ids:
+                    heard.add(protocol.decode_message(msg).wheel)
+            except (FrameError, ValueError, KeyError):
+                continue
+    return [w.name for i, w in enumerate(model.wheels) if w.measured and i not in heard]
 def _fast(path: Path, protocol, cfg, args: argparse.Namespace):
     """The vectorised replay of a candump .log, or None (then the per-frame path runs)."""
     def explain(reason: str) -> None:
@@ -202,16 +235,30 @@ class ProgressBar:
 
 
 # ---------------------------------------------------------------------------------------------- output
+#: units of the trajectory columns (amrbridge.replay.COLUMNS), for the CSV header
+UNITS = {"t": "s", "x": "m", "y": "m", "theta": "rad", "vx": "m/s", "vy": "m/s", "wz": "rad/s"}
+
+
 def write_csv(result, path: str, usage_error: type[Exception]) -> None:
-    """``t,x,y,theta,vx,vy,wz`` header and one row per step (t with µs, the rest with 12 digits)."""
+    """Header ``t[s],x[m],…,wz[rad/s]`` and one row per step; t from the log's first frame [s] (µs), the rest
+    with 12 digits. ``-`` writes to stdout (then the summary line follows the rows)."""
     import numpy as np
 
     from amrbridge.replay import COLUMNS
 
+    rows = result.trajectory()
+    if len(rows) and result.first_stamp is not None:
+        rows = rows.copy()
+        rows[:, 0] -= result.first_stamp
+    header = ",".join(f"{c}[{UNITS[c]}]" for c in COLUMNS)
+    fmt = ["%.6f"] + ["%.12g"] * (len(COLUMNS) - 1)
+    if path == "-":
+        np.savetxt(sys.stdout, rows, delimiter=",", header=header, comments="", fmt=fmt)
+        sys.stdout.flush()
+        return
     try:
         with open(path, "w", encoding="ascii", newline="") as f:
-            np.savetxt(f, result.trajectory(), delimiter=",", header=",".join(COLUMNS), comments="",
-                       fmt=["%.6f"] + ["%.12g"] * (len(COLUMNS) - 1))
+            np.savetxt(f, rows, delimiter=",", header=header, comments="", fmt=fmt)
     except OSError as exc:
         raise usage_error(f"--csv {path}: {exc.strerror or exc}") from None
 
@@ -229,23 +276,47 @@ def _pyplot():
     return plt
 
 
-def write_plot(result, path: str, plt, *, title: str, usage_error: type[Exception]) -> None:
-    """The path in the odom frame with equal axes, a start (origin) and an end marker."""
+ARROWS = 24  # heading arrows along the path
+
+
+def write_plot(result, path: str, plt, *, title: str, usage_error: type[Exception], model=None) -> None:
+    """Left: the path in the odom frame with equal axes, start and end markers and heading arrows (a holonomic
+    robot's heading is not the path's direction). Right: wheel speeds over time, the ones the odometry's
+    twist implies (inverse kinematics of each step's twist, rad/s), when *model* is given."""
     import numpy as np
 
     x = np.concatenate(([0.0], result.x))
     y = np.concatenate(([0.0], result.y))
-    fig, ax = plt.subplots(figsize=(7, 6), dpi=100)
+    theta = np.concatenate(([0.0], result.theta))
+    panels = 2 if model is not None and result.steps else 1
+    fig, axes = plt.subplots(1, panels, figsize=(7 * panels, 6), dpi=100, squeeze=False)
+    ax = axes[0][0]
     try:
         ax.plot(x, y, "-", color="tab:blue", lw=1.5, label="odometry")
         ax.plot(x[0], y[0], "o", color="tab:green", ms=8, label="start")
         ax.plot(x[-1], y[-1], "s", color="tab:red", ms=8, label=f"end ({x[-1]:.3f}, {y[-1]:.3f})")
+        idx = np.unique(np.linspace(0, len(x) - 1, min(ARROWS, len(x))).round().astype(int))
+        span = max(float(np.ptp(x)), float(np.ptp(y)), 0.1)
+        ax.quiver(x[idx], y[idx], np.cos(theta[idx]), np.sin(theta[idx]), angles="xy", scale_units="xy",
+                  scale=1.0 / (0.06 * span), width=0.004, color="tab:orange", label="heading θ")
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         ax.set_title(f"{title}  ({result.steps} steps, {result.duration:.1f} s)")
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best")
+        if panels == 2:
+            w = axes[0][1]
+            t = result.t - (result.first_stamp if result.first_stamp is not None else result.t[0])
+            speeds = np.array([model.inverse(np.array([vx, vy, wz])).wheel_speeds
+                               for vx, vy, wz in zip(result.vx, result.vy, result.wz, strict=True)])
+            for i, name in enumerate(model.wheel_names):
+                w.plot(t, speeds[:, i], lw=1.0, label=name)
+            w.set_xlabel("t [s] (from the first frame)")
+            w.set_ylabel("wheel speed [rad/s]")
+            w.set_title("wheel speeds implied by the odometry twist")
+            w.grid(True, alpha=0.3)
+            w.legend(loc="best")
         try:
             fig.savefig(path, format="png")
         except OSError as exc:
