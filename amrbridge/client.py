@@ -24,7 +24,7 @@ import math
 import socket
 import sys
 import time
-from collections.abc import AsyncIterator, Callable, Mapping, Sequence
+from collections.abc import AsyncGenerator, Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -211,7 +211,8 @@ class Verdict:
                                                                                "stale_commands").values())
         accepted = max(0, admitted - (1 if zero else 0)) if sent else 0
         refused, bad = _delta(before, after, "refused_commands"), _delta(before, after, "bad_commands")
-        checks = after.get("checks") if isinstance(after.get("checks"), dict) else {}
+        raw_checks = after.get("checks")
+        checks: dict[str, Any] = raw_checks if isinstance(raw_checks, dict) else {}
         state = after.get("state") if isinstance(after.get("state"), str) else None
         if state == "estop" or checks.get("estop") is True:
             outcome = "estop"
@@ -414,7 +415,7 @@ class RobotClient:
                                                                                    timeout=timeout))
         return await asyncio.to_thread(get)
 
-    async def samples(self, name: str, kind: type = dict) -> AsyncIterator[Any]:
+    async def samples(self, name: str, kind: type = dict) -> AsyncGenerator[Any, None]:
         """Every JSON sample of ``…/name`` that is a *kind*, as it arrives (the async iterator ends when the
         client closes or the caller stops iterating)."""
         loop = asyncio.get_running_loop()
@@ -441,16 +442,16 @@ class RobotClient:
             with contextlib.suppress(ValueError):
                 self._entities.remove(sub)
 
-    def poses(self) -> AsyncIterator[dict[str, Any]]:
+    def poses(self) -> AsyncGenerator[dict[str, Any], None]:
         """``…/pose`` samples: ``{"stamp", "seq", "x", "y", "theta", "vx", "vy", "wz"}`` (m, rad, s)."""
         return self.samples("pose", dict)
 
-    def wheels(self) -> AsyncIterator[list[Any]]:
+    def wheels(self) -> AsyncGenerator[list[Any], None]:
         return self.samples("wheels", list)
 
     async def next_pose(self, timeout: float = 5.0) -> dict[str, Any]:
         """The next pose; :class:`TimeoutError` if none comes within *timeout* s."""
-        it = self.poses()
+        it = self.samples("pose", dict)
         try:
             return await asyncio.wait_for(anext(it), timeout)
         finally:

@@ -119,13 +119,13 @@ def main(args: argparse.Namespace) -> int:
             raise UsageError("--dt: must be > 0 s")
         if not 1 <= args.steps <= MAX_STEPS:
             raise UsageError(f"--steps: must be within 1…{MAX_STEPS} (for a longer horizon use a larger --dt)")
-        pose, twist = Pose2D(0.0, 0.0, 0.0), Twist2D(args.vx, args.vy, args.wz)
+        pose, body = Pose2D(0.0, 0.0, 0.0), Twist2D(args.vx, args.vy, args.wz)
         progress = sys.stderr.isatty() and args.steps >= 1_000_000
         chunk = max(1, args.steps // 100)
         with np.errstate(all="ignore"):
             for k in range(args.steps):
                 try:
-                    pose = integrate(pose, twist, args.dt, cfg.drive.odometry.integration)
+                    pose = integrate(pose, body, args.dt, cfg.drive.odometry.integration)
                 except ValueError as exc:  # the pose left the floats: an out-of-range result, not a crash
                     raise UsageError(f"integrate: the result is out of range after {k} steps ({exc})") from None
                 if progress and k % chunk == 0:

@@ -353,7 +353,10 @@ async def _watch(args: argparse.Namespace) -> int:
             out.keep(s.liveliness().declare_subscriber(f"{prefix}/alive", _alive_to_loop(loop, view.on_alive),
                                                        history=True))
             # a bridge that is not there at start: offline after the liveliness query came back empty
-            loop.call_later(STATUS_QUERY_TIMEOUT, lambda: view.alive is None and view.on_alive(False))
+            def absent() -> None:
+                if view.alive is None:
+                    view.on_alive(False)
+            loop.call_later(STATUS_QUERY_TIMEOUT, absent)
             end = None if args.timeout is None else loop.time() + args.timeout
             last = -math.inf
             if tty:
