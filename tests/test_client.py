@@ -100,3 +100,25 @@ def test_verdict_rule():
     assert Verdict.between(before, {**after, "state": "estop"}, 5, matched=True).outcome == "estop"
     assert Verdict.between(before, None, 5, matched=True).outcome == "unknown"
     assert Verdict.between(before, after, 5, matched=False).outcome == "unmatched"
+
+
+def test_operator_credentials_open_the_session_on_the_acl_router(capsys, tmp_path):
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    operator = root / "config" / "zenoh" / "client_operator.json5"
+    wrong = tmp_path / "wrong.json5"
+    wrong.write_text('{ transport: { auth: { usrpwd: { user: "operator", password: "not-it" } } } }\n')
+    router, port = open_router(router_acl_config)
+    try:
+        ok = main(["pose", "--once", "--timeout", "0.5", "--connect", f"tcp/127.0.0.1:{port}",
+                   "--zenoh-config", str(operator)])
+        _, ok_err = capsys.readouterr()
+        bad = main(["pose", "--once", "--timeout", "0.5", "--connect", f"tcp/127.0.0.1:{port}",
+                    "--zenoh-config", str(wrong)])
+        _, bad_err = capsys.readouterr()
+    finally:
+        router.close()
+    assert ok == 1 and "no pose on amr/r1/pose within 0.5 s" in ok_err  # in, but no bridge publishes
+    assert "refused the session" not in ok_err
+    assert bad == 1 and "refused the session" in bad_err and bad_err.count("\n") == 1
