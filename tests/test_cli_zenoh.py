@@ -330,6 +330,10 @@ def test_table_and_frame():
     text = "\n".join(pose_cmd.table_lines(view, PREFIX, "tcp/127.0.0.1:7447"))
     assert "link        OFFLINE   (the bridge's amr/t1/alive token is gone since 1.5 s)" in text
     assert "left" in text and "+12.250" in text and "(2 samples ignored" in text
+    # a bridge that stamps last_error ({"text", "age"}) reads the same, with its age
+    view.on_status(json.dumps({**STATUS, "last_error": {"text": "cmd_vel refused", "age": 2.5}}).encode(),
+                   "application/json", False)
+    assert "last error  cmd_vel refused (2.5 s ago)" in pose_cmd.table_lines(view, PREFIX, "x")
     frame = pose_cmd.tty_frame(["a", "b"])
     assert frame == "\x1b[Ha\x1b[K\nb\x1b[K\n\x1b[J"
     assert pose_cmd.num(None) == "-" and pose_cmd.num(True) == "-" and pose_cmd.num(float("nan")) == "-"

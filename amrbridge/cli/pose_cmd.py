@@ -180,6 +180,15 @@ def _estop(status: dict[str, Any]) -> str:
     return "-" if value is None else ("yes" if value else "no")
 
 
+def _last_error(status: dict[str, Any]) -> str | None:
+    """``last_error`` as text: a string, or a mapping ``{"text", "age"}`` (a bridge that stamps it)."""
+    err = status.get("last_error")
+    if isinstance(err, dict):
+        text, age = err.get("text"), err.get("age")
+        return None if not text else f"{text} ({num(age, '.1f')} s ago)" if age is not None else str(text)
+    return None if err in (None, "") else str(err)
+
+
 def plain_line(view: PoseView) -> str:
     """One line per update, ``key=value`` separated by spaces (strings JSON-quoted when they have spaces)::
 
@@ -190,7 +199,7 @@ def plain_line(view: PoseView) -> str:
     """
     p = view.pose or {}
     s = view.status or {}
-    err = s.get("last_error")
+    err = _last_error(s)
     err_text = "-" if err in (None, "") else (json.dumps(str(err)) if " " in str(err) else str(err))
     wheels = []
     for w in view.wheels or []:
@@ -220,7 +229,7 @@ def table_lines(view: PoseView, prefix: str, via: str, unicode: bool = True) -> 
         lines += ["state       waiting for …/status", "last error  -"]
     else:
         lines += [f"state       {_text(s.get('state')):<12} e-stop {_estop(s):<4} faults {_faults(s)}",
-                  f"last error  {_text(s.get('last_error'))}"]
+                  f"last error  {_text(_last_error(s))}"]
     p = view.pose
     if p is None:
         lines += [f"pose        waiting for {prefix}/pose …", "twist       -"]
