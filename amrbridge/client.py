@@ -42,21 +42,10 @@ VERDICT_WAIT = 1.0  # s: after the last command, how long the counters may take 
 
 
 def is_loopback(endpoint: str) -> bool:
-    import ipaddress
+    """A well-formed endpoint that only reaches this machine (``ConfigError`` for a malformed one)."""
+    from amrbridge.transport.zenoh_config import is_loopback_endpoint, parse_endpoint
 
-    from amrbridge.transport.zenoh_config import parse_endpoint
-
-    parse_endpoint(endpoint, path="endpoint", listen=False)
-    proto, _, rest = endpoint.partition("/")
-    if proto in ("unixsock-stream", "unixpipe"):
-        return True
-    host = rest.split("#", 1)[0].split("?", 1)[0].rpartition(":")[0].strip("[]")
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
+    return is_loopback_endpoint(parse_endpoint(endpoint, path="endpoint", listen=False))
 
 
 def _has_access_control(config: Any) -> bool:

@@ -176,7 +176,12 @@ async def test_amrbridge_view_serves_a_running_bridge():
                     drive = asyncio.create_task(robot.drive(0.4, 0.0, 0.0, duration=1.0))
                     got = await client.messages({"/pose": 20, "/wheels": 1, "/status": 1, "/path": 2})
                     assert (await drive).outcome == "accepted"
-                    got.update(await client.messages({"/pose": 1}))
+                    odom_x = bridge.pose.x  # stopped (the zero came with the verdict's wait): it stays put
+                    late = []  # read on through the backlog until the stopped pose comes (bounded)
+                    for _ in range(3000):
+                        late += (await client.messages({"/pose": 1}))["/pose"]
+                        if abs(late[-1].pose.position.x - odom_x) < 0.02:
+                            break
             finally:
                 await client.ws.close()
         finally:
@@ -186,6 +191,7 @@ async def test_amrbridge_view_serves_a_running_bridge():
             await runner
     assert proc.returncode in (0, -15)
     assert all(p.frame_id == "odom" for p in got["/pose"])
-    assert max(p.pose.position.x for p in got["/pose"]) > 0.05  # it drove forward along +x
+    assert odom_x > 0.2  # 0.4 m/s for 1 s along +x, less the ramp (1 m/s²) and the stop
+    assert late[-1].pose.position.x == pytest.approx(odom_x, abs=0.02)  # what Foxglove sees is the odometry
     assert set(got["/wheels"][0]) == {"left", "right"}
     assert got["/status"][0]["robot"] == cfg.robot.name

@@ -56,6 +56,7 @@ __all__ = [
     "build_config",
     "from_mapping",
     "init_logging",
+    "is_loopback_endpoint",
     "loopback_config",
     "open_session",
     "parse_endpoint",
@@ -281,6 +282,10 @@ def _is_loopback_endpoint(endpoint: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
+
+
+#: Whether an endpoint only reaches this machine (the rule loopback_config enforces; the CLI's warning uses it).
+is_loopback_endpoint = _is_loopback_endpoint
 
 
 def loopback_config(mode: str = "peer", listen: Sequence[str] = (),
