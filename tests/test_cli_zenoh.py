@@ -141,8 +141,9 @@ def test_cmd_json_stream_then_zero(bridge, capsys):
                          "--vx", "0.25", "--vy", "-0.1", "--wz", "0.5", "--for", "0.5", "--rate", "40")
     elapsed = time.monotonic() - t0
     assert code == 0, err
-    assert err == ""
+    assert err == "warning: no verdict: nothing answered …/status\n"  # the stand-in answers no …/status
     summary = json.loads(out)
+    assert summary["verdict"]["outcome"] == "unknown"
     assert summary["key"] == f"{PREFIX}/cmd_vel" and summary["encoding"] == "application/json"
     assert summary["zero"] is True and summary["interrupted"] is False and summary["matched"] is True
     assert wait_until(lambda: len(bridge.commands()) >= summary["sent"] + 1)
@@ -180,8 +181,11 @@ def test_cmd_cdr_robot_flag(bridge, capsys):
 def test_estop_flags(bridge, capsys, flag, action, payload):
     code, out, err = run(capsys, "cmd", "--connect", bridge.endpoint, "--prefix", PREFIX, flag)
     assert code == 0, err
-    assert json.loads(out) == {"key": f"{PREFIX}/estop", "encoding": "application/json", "payload": payload,
-                               "matched": True}
+    summary = json.loads(out)
+    assert summary["verdict"]["outcome"] == "unknown"  # the stand-in answers no …/status
+    del summary["verdict"]
+    assert summary == {"key": f"{PREFIX}/estop", "encoding": "application/json", "payload": payload,
+                       "matched": True}
     assert wait_until(lambda: bridge.on(f"{PREFIX}/estop"))
     time.sleep(0.05)
     samples = bridge.on(f"{PREFIX}/estop")
@@ -192,11 +196,14 @@ def test_estop_flags(bridge, capsys, flag, action, payload):
     assert bridge.on(f"{PREFIX}/cmd_vel") == []
 
 
-@pytest.mark.parametrize("extra", [["--for", "0.1"], ["--estop"]])
-def test_cmd_warns_when_nothing_subscribes(bridge, capsys, extra):
+@pytest.mark.parametrize("extra, code_expected", [
+    (["--for", "0.1"], 1), (["--estop"], 1),
+    (["--for", "0.1", "--allow-unmatched"], 0), (["--estop", "--allow-unmatched"], 0)])
+def test_cmd_warns_when_nothing_subscribes(bridge, capsys, extra, code_expected):
     code, out, err = run(capsys, "cmd", "--connect", bridge.endpoint, "--prefix", "zz/nobody", *extra)
-    assert code == 0
+    assert code == code_expected
     assert json.loads(out)["matched"] is False
+    assert json.loads(out)["verdict"]["outcome"] == "unmatched"
     assert err.startswith("warning: nothing subscribes to zz/nobody/") and err.count("\n") == 1
 
 
@@ -263,6 +270,7 @@ def test_pose_once_timeout(bridge, capsys):
 
 
 def test_pose_live_plain_lines(bridge, publishing, capsys):
+    bridge.entities.append(bridge.session.liveliness().declare_token(f"{PREFIX}/alive"))
     bridge.answer_status(STATUS)  # the state comes from the start-up query: status is never published here
     publishing(("pose", POSE), ("wheels", WHEELS))
     code, out, err = run(capsys, "pose", "--timeout", "2.0", "--connect", bridge.endpoint, "--prefix", PREFIX)
@@ -270,7 +278,7 @@ def test_pose_live_plain_lines(bridge, publishing, capsys):
     lines = out.splitlines()
     assert 2 <= len(lines) <= 14  # ~5 lines a second although the pose comes at 50 Hz (100 in 2 s)
     assert "\x1b" not in out  # not a terminal: no ANSI
-    assert lines[-1] == ("seq=7 x=+1.250 y=-0.500 theta=+0.750rad/+43.0deg vx=+0.200 vy=+0.000 wz=+0.100 "
+    assert lines[-1] == ("link=live seq=7 x=+1.250 y=-0.500 theta=+0.750rad/+43.0deg vx=+0.200 vy=+0.000 wz=+0.100 "
                          'state=running last_error="feedback lost on left" '
                          "wheels=left:+1.500/+12.250,right:+1.750/+12.500")
 
@@ -282,7 +290,7 @@ def test_pose_sigint_exits_0(bridge, publishing):
                             text=True, env={**os.environ, "TERM": "dumb"})
     try:
         first = proc.stdout.readline()  # blocks until the first plain line
-        assert first.startswith("seq=7 ")
+        assert "seq=7 " in first
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=10)
     finally:
@@ -299,6 +307,7 @@ def test_table_and_frame():
     lines = pose_cmd.table_lines(view, PREFIX, "tcp/127.0.0.1:7447")
     assert any("waiting for amr/t1/pose" in line for line in lines)
     view.on_pose(json.dumps(POSE).encode(), "application/json", False)
+    t[0] = 100.25
     view.on_wheels(json.dumps(WHEELS).encode(), "application/json", False)
     view.on_status_reply(json.dumps(STATUS).encode(), "application/json", False)
     view.on_status_reply(json.dumps({"state": "fault"}).encode(), "application/json", False)  # older: ignored
@@ -309,7 +318,22 @@ def test_table_and_frame():
     assert "running" in text and "feedback lost on left" in text and "e-stop no" in text
     assert "+1.250 m" in text and "+0.750 rad" in text and f"{math.degrees(0.75):+.1f}°" in text
     assert "0.5 s ago" in text and "vx  +0.200 m/s" in text
+    assert "link        live" in text
+    assert "wheels      received 0.2 s ago" in text  # their own age (0.25 s), not the pose's (0.5 s)
+    t[0] = 102.0
+    text = "\n".join(pose_cmd.table_lines(view, PREFIX, "tcp/127.0.0.1:7447"))
+    assert "link        STALE   (no pose for 2.0 s" in text
+    view.on_alive(True)
+    t[0] = 103.0
+    view.on_alive(False)
+    t[0] = 104.5
+    text = "\n".join(pose_cmd.table_lines(view, PREFIX, "tcp/127.0.0.1:7447"))
+    assert "link        OFFLINE   (the bridge's amr/t1/alive token is gone since 1.5 s)" in text
     assert "left" in text and "+12.250" in text and "(2 samples ignored" in text
+    # a bridge that stamps last_error ({"text", "age"}) reads the same, with its age
+    view.on_status(json.dumps({**STATUS, "last_error": {"text": "cmd_vel refused", "age": 2.5}}).encode(),
+                   "application/json", False)
+    assert "last error  cmd_vel refused (2.5 s ago)" in pose_cmd.table_lines(view, PREFIX, "x")
     frame = pose_cmd.tty_frame(["a", "b"])
     assert frame == "\x1b[Ha\x1b[K\nb\x1b[K\n\x1b[J"
     assert pose_cmd.num(None) == "-" and pose_cmd.num(True) == "-" and pose_cmd.num(float("nan")) == "-"
@@ -332,7 +356,8 @@ def test_table_and_frame():
     ["cmd", "--prefix", "amr//r1"],
     ["cmd", "--robot", "r/1"],
     ["cmd", "--robot", "r1", "--prefix", "amr/r1"],
-    ["cmd", "--connect", "tcp/10.1.2.3:7447"],
+    ["cmd", "--connect", "tcp/10.1.2.3"],
+    ["cmd", "--connect", "bogus/10.1.2.3:7447"],
     ["cmd", "--connect", "tcp/127.0.0.1:0"],
     ["cmd", "--estop", "--clear-estop"],
     ["cmd", "--estop", "--vx", "0.1"],

@@ -165,9 +165,7 @@ def test_the_spy_sees_a_violation():
 
 #: file → the private names it imports from another package today (issue-9 refactor). Exact: a new one fails,
 #: and so does an entry that is no longer true.
-KNOWN_PRIVATE_IMPORTS: dict[str, set[str]] = {
-    "amrbridge/cli/zenoh_client.py": {"amrbridge.transport.zenoh_config._check_key_prefix"},
-}
+KNOWN_PRIVATE_IMPORTS: dict[str, set[str]] = {}
 
 def private_imports(path: Path) -> set[str]:
     """``from pkg.mod import _name`` in ``path`` where ``pkg`` is not the package ``path`` belongs to."""

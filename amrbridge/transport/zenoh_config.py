@@ -56,6 +56,7 @@ __all__ = [
     "build_config",
     "from_mapping",
     "init_logging",
+    "is_loopback_endpoint",
     "loopback_config",
     "open_session",
     "parse_endpoint",
@@ -102,7 +103,7 @@ def _endpoints(listen: bool) -> Rule:
 
 def _key_expr(value: str) -> bool | str:
     try:
-        _check_key_prefix(value, path="")
+        check_key_prefix(value, path="")
     except ConfigError as exc:
         return exc.reason
     return True
@@ -201,7 +202,7 @@ def _endpoint_list(value: Any, *, path: str, listen: bool) -> tuple[str, ...]:
     return out
 
 
-def _check_key_prefix(value: Any, *, path: str) -> str:
+def check_key_prefix(value: Any, *, path: str) -> str:
     if not isinstance(value, str) or not value:
         raise ConfigError(f"expected a non-empty key expression like 'amr/robot1', got {value!r}", path=path)
     bad = sorted(set(value) & set("*$?#"))
@@ -281,6 +282,10 @@ def _is_loopback_endpoint(endpoint: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
+
+
+#: Whether an endpoint only reaches this machine (the rule loopback_config enforces; the CLI's warning uses it).
+is_loopback_endpoint = _is_loopback_endpoint
 
 
 def loopback_config(mode: str = "peer", listen: Sequence[str] = (),
