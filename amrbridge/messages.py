@@ -249,82 +249,85 @@ def _covariance(values: Sequence[float] | None, default: Sequence[float], *, pat
 
 
 class OdometryEncoder:
-    """Serializes ``nav_msgs/msg/Odometry`` to ROS 2 CDR (little-endian), reusing one message object.
+    """Serializes ``nav_msgs/msg/Odometry`` to ROS 2 CDR (little-endian) into one preallocated buffer.
 
-    Frame ids and covariances are fixed at construction (from configuration); :meth:`encode` only
-    writes the stamp, pose and twist into the prebuilt message and serializes it (a few µs).
+    Frame ids and covariances are fixed at construction (from configuration), so the message's layout is too:
+    it is compiled once from rosbags' message definition (:class:`amrbridge.ros2.compiled.CompiledMessage`)
+    and :meth:`write` only packs the stamp, pose and twist into the buffer (well under a µs).
     Not thread-safe: use one encoder per publishing task/thread.
 
     Covariances: 6 numbers (the diagonal of the 6×6, order x y z roll pitch yaw / vx vy vz wx wy wz) or
     36 numbers (row-major). Non-finite pose/twist values are sent as they are (CDR carries IEEE NaN).
     """
 
-    __slots__ = ("_msg", "_header", "_position", "_orientation", "_linear", "_angular", "_size", "_ser",
-                 "_store", "frame_id", "child_frame_id")
+    __slots__ = ("_compiled", "_write", "_store", "frame_id", "child_frame_id", "pose_covariance",
+                 "twist_covariance")
 
     def __init__(self, frame_id: str = "odom", child_frame_id: str = "base_link", *,
                  pose_covariance: Sequence[float] | None = None,
                  twist_covariance: Sequence[float] | None = None,
                  path: str = "odometry") -> None:
+        from amrbridge.ros2.compiled import CompiledMessage
+
         for name, value in (("frame_id", frame_id), ("child_frame_id", child_frame_id)):
             if not isinstance(value, str) or "\x00" in value:
                 raise ConfigError(f"expected a frame name, got {value!r}", path=f"{path}.{name}")
         self.frame_id = frame_id
         self.child_frame_id = child_frame_id
+        pose_cov = _covariance(pose_covariance, DEFAULT_POSE_VARIANCE, path=f"{path}.pose_covariance")
+        twist_cov = _covariance(twist_covariance, DEFAULT_TWIST_VARIANCE, path=f"{path}.twist_covariance")
+        self.pose_covariance = tuple(pose_cov.tolist())  # the 36 numbers: equal tuples give equal bytes
+        self.twist_covariance = tuple(twist_cov.tolist())
         store = _typestore()
         t = store.types
-        self._header = t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=0, nanosec=0),
-                                                frame_id=frame_id)
-        point, quat, vec = t["geometry_msgs/msg/Point"], t["geometry_msgs/msg/Quaternion"], \
-            t["geometry_msgs/msg/Vector3"]
-        self._position = point(x=0.0, y=0.0, z=0.0)
-        self._orientation = quat(x=0.0, y=0.0, z=0.0, w=1.0)
-        self._linear = vec(x=0.0, y=0.0, z=0.0)
-        self._angular = vec(x=0.0, y=0.0, z=0.0)
-        pose = t["geometry_msgs/msg/PoseWithCovariance"](
-            pose=t["geometry_msgs/msg/Pose"](position=self._position, orientation=self._orientation),
-            covariance=_covariance(pose_covariance, DEFAULT_POSE_VARIANCE, path=f"{path}.pose_covariance"))
-        twist = t["geometry_msgs/msg/TwistWithCovariance"](
-            twist=t["geometry_msgs/msg/Twist"](linear=self._linear, angular=self._angular),
-            covariance=_covariance(twist_covariance, DEFAULT_TWIST_VARIANCE, path=f"{path}.twist_covariance"))
-        self._msg = t[ODOMETRY_TYPE](header=self._header, child_frame_id=child_frame_id, pose=pose,
-                                     twist=twist)
-        msgdef = store.get_msgdef(ODOMETRY_TYPE)
-        # Everything variable-length (the frame ids) is fixed now, so the size is too.
-        self._size = 4 + msgdef.getsize_cdr(0, self._msg, store)
-        self._ser = msgdef.serialize_cdr_le
+        vec = t["geometry_msgs/msg/Vector3"]
+        template = t[ODOMETRY_TYPE](
+            header=t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=0, nanosec=0),
+                                            frame_id=frame_id),
+            child_frame_id=child_frame_id,
+            pose=t["geometry_msgs/msg/PoseWithCovariance"](
+                pose=t["geometry_msgs/msg/Pose"](position=t["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=0.0),
+                                                 orientation=t["geometry_msgs/msg/Quaternion"](
+                                                     x=0.0, y=0.0, z=0.0, w=1.0)),
+                covariance=pose_cov),
+            twist=t["geometry_msgs/msg/TwistWithCovariance"](
+                twist=t["geometry_msgs/msg/Twist"](linear=vec(x=0.0, y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=0.0)),
+                covariance=twist_cov))
+        self._compiled = CompiledMessage(store, ODOMETRY_TYPE, template)
+        self._write = self._compiled.writer((
+            "header.stamp.sec", "header.stamp.nanosec", "pose.pose.position.x", "pose.pose.position.y",
+            "pose.pose.orientation.z", "pose.pose.orientation.w", "twist.twist.linear.x", "twist.twist.linear.y",
+            "twist.twist.angular.z"))
         self._store = store
 
     @property
     def message(self) -> Any:
-        """The rosbags message object (its values are those of the last :meth:`encode`)."""
-        return self._msg
+        """The rosbags message the buffer holds now (decoded from it: the values of the last encode)."""
+        return self._store.deserialize_cdr(bytes(self._compiled.buffer), ODOMETRY_TYPE)
 
     @property
     def size(self) -> int:
         """Bytes per encoded message, header included."""
-        return self._size
+        return len(self._compiled.buffer)
+
+    def same_bytes_as(self, other: OdometryEncoder) -> bool:
+        """Whether both encode every pose to the same bytes (same frame ids and covariances)."""
+        return (self.frame_id, self.child_frame_id, self.pose_covariance, self.twist_covariance) == \
+            (other.frame_id, other.child_frame_id, other.pose_covariance, other.twist_covariance)
+
+    def write(self, stamp: float, x: float, y: float, theta: float,
+              vx: float, vy: float, wz: float) -> bytearray:
+        """The message in the encoder's own buffer, returned: valid until the next :meth:`write`.
+        Raises ProtocolError when ``stamp`` does not fit a ROS Time."""
+        sec, nanosec = stamp_to_ros(stamp)
+        half = 0.5 * theta
+        self._write(sec, nanosec, x, y, math.sin(half), math.cos(half), vx, vy, wz)
+        return self._compiled.buffer
 
     def encode(self, stamp: float, x: float, y: float, theta: float,
                vx: float, vy: float, wz: float) -> bytes:
-        sec, nanosec = stamp_to_ros(stamp)
-        stamp_msg = self._header.stamp
-        stamp_msg.sec = sec
-        stamp_msg.nanosec = nanosec
-        self._position.x = float(x)
-        self._position.y = float(y)
-        half = 0.5 * float(theta)
-        self._orientation.z = math.sin(half)
-        self._orientation.w = math.cos(half)
-        self._linear.x = float(vx)
-        self._linear.y = float(vy)
-        self._angular.z = float(wz)
-        buf = bytearray(self._size)
-        buf[1] = 1  # encapsulation: CDR little-endian, options 00 00
-        end = self._ser(memoryview(buf)[4:], 0, self._msg, self._store)
-        if end + 4 != self._size:  # pragma: no cover - would be a rosbags bug
-            raise ProtocolError(f"Odometry serialized to {end + 4} bytes, expected {self._size}")
-        return bytes(buf)
+        """The message as bytes of its own (a copy of :meth:`write`'s buffer)."""
+        return bytes(self.write(stamp, x, y, theta, vx, vy, wz))
 
 
 @lru_cache(maxsize=8)
