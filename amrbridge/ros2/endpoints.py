@@ -84,7 +84,8 @@ class RosPublisher:
     def _on_matching(self, status: Any) -> None:  # Zenoh thread: one attribute store
         self.matched = bool(status.matching)
 
-    def put(self, payload: bytes) -> None:
+    def put(self, payload: bytes | bytearray) -> None:
+        """A bytearray is copied by zenoh during the put: the caller may overwrite it right after."""
         self.sequence_number += 1
         self._pub.put(payload, attachment=encode_attachment(self.sequence_number, time.time_ns(), self.gid))
 
@@ -154,17 +155,23 @@ class Ros2Endpoints:
             self._declared.append(s.liveliness().declare_token(token))
             self.subscription_tokens.append(token)
 
-    def publish_step(self, step: Any, wheels: Sequence[Any]) -> None:
+    def publish_step(self, step: Any, wheels: Sequence[Any], *,
+                     odom_payload: bytes | bytearray | None = None) -> None:
         """Publish one odometry step (``OdometryStep``) and the wheels' states (``WheelState``: position [rad],
-        velocity [rad/s], steering heading [rad]) on the topics someone subscribes to."""
+        velocity [rad/s], steering heading [rad]) on the topics someone subscribes to.
+
+        ``odom_payload``: this step already encoded by an encoder whose bytes are this node's
+        (``OdometryEncoder.same_bytes_as``; the caller's ``amr/<robot>/odom``): one encoding for both keys."""
         pubs = self.publishers
         p, t = step.pose, step.twist
-        odom = pubs.get("odom")
-        if odom is not None and odom.matched:
-            odom.put(self.odom_encoder.encode(step.stamp, p.x, p.y, p.theta, t.vx, t.vy, t.wz))
+        pub = pubs.get("odom")
+        if pub is not None and pub.matched:
+            if odom_payload is None:
+                odom_payload = self.odom_encoder.write(step.stamp, p.x, p.y, p.theta, t.vx, t.vy, t.wz)
+            pub.put(odom_payload)
         tf = pubs.get("tf")
         if tf is not None and tf.matched:
-            tf.put(self.tf_encoder.encode(step.stamp, p.x, p.y, p.theta))  # type: ignore[union-attr]
+            tf.put(self.tf_encoder.write(step.stamp, p.x, p.y, p.theta))  # type: ignore[union-attr]
         js = pubs.get("joint_states")
         if js is not None and js.matched:
             positions, velocities = [], []
@@ -176,7 +183,7 @@ class Ros2Endpoints:
                 else:  # a steering joint: its heading; its rate is not measured
                     positions.append(w.steering)
                     velocities.append(math.nan)
-            js.put(self.joint_states_encoder.encode(step.stamp, positions, velocities))  # type: ignore[union-attr]
+            js.put(self.joint_states_encoder.write(step.stamp, positions, velocities))  # type: ignore[union-attr]
 
     def close(self) -> None:
         """Undeclare everything: publishers (token first), subscriptions, the node token last. Twice is safe."""

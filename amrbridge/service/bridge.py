@@ -34,7 +34,7 @@ from amrbridge.can.bus import FrameReader, open_bus_from_section, send
 from amrbridge.can.protocol import Protocol, compile_protocol
 from amrbridge.config import Config
 from amrbridge.errors import LinkError
-from amrbridge.estimator import Estimator, OdometryStep
+from amrbridge.estimator import Estimator
 from amrbridge.safety import SlipFlag
 from amrbridge.service.core import BridgeCore
 from amrbridge.service.handoff import LatestSlot, to_loop
@@ -75,7 +75,6 @@ class Bridge:
         self._stop = asyncio.Event()
         self._wake = asyncio.Event()  # a fresh command for an early tick
         self._control_beat = time.monotonic()
-        self._pose_pending: OdometryStep | None = None
         self._snapshot_rev = -1
         self._cmd_slot: LatestSlot | None = None
 
@@ -301,13 +300,8 @@ class Bridge:
     def _on_frames(self, batch: list[can.Message]) -> None:
         """The reader's callback: frames to the core, its odometry steps to the publisher."""
         steps = self.core.on_frames(batch, time.monotonic())
-        if steps:
-            if self.config.control.publish_rate is None:
-                if self._publisher is not None:
-                    for step in steps:
-                        self._publisher.pose(step)
-            else:
-                self._pose_pending = steps[-1]
+        if steps and self._publisher is not None:  # the newest only, once per wake-up (Publisher.offer)
+            self._publisher.offer(steps[-1], now=self.config.control.publish_rate is None)
 
     def _on_cmd_vel(self, item: tuple[bytes, str, bool, float]) -> None:
         payload, encoding, _delete, t = item
@@ -382,9 +376,8 @@ class Bridge:
         if rate is None:
             return
         while True:
-            step, self._pose_pending = self._pose_pending, None
-            if step is not None and self._publisher is not None:
-                self._publisher.pose(step)
+            if self._publisher is not None:
+                self._publisher.flush()
             await asyncio.sleep(1.0 / rate)
 
     async def _status_loop(self) -> None:

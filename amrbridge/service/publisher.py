@@ -4,10 +4,19 @@ and the status snapshot its queryable answers from.
 The snapshot is immutable bytes, swapped by one attribute store on the loop; a Zenoh thread answering a
 ``…/status`` query reads that attribute and nothing else, so it never sees state the loop is changing.
 With ROS 2 enabled, every published pose also goes out as odom, tf and joint_states (amrbridge/ros2).
+
+Per pose, each payload is encoded at most once and only while someone subscribes: the compiled encoders
+write into their own preallocated buffers, which go to ``put`` as they are (zenoh's binding copies a
+bytearray during the put, so the next write cannot reach a sample already sent). ``…/odom`` and the ROS 2
+odom share one encoding whenever their bytes are the same (same frame ids and covariances: the ``ros2``
+covariance defaults are the ``…/odom`` ones); configured ``ros2.*_covariance_diagonal`` that differ from the
+defaults make the ROS 2 odom its own encoding. Which steps get published (the newest of a batch, at most
+once per loop wake-up or at ``publish_rate``) is the bridge's choice (service/bridge.py).
 """
 
 from __future__ import annotations
 
+import asyncio
 from typing import Any
 
 from amrbridge import messages
@@ -19,20 +28,56 @@ class Publisher:
     def __init__(self, zio: Any, control: ControlSection, wheels: Any = None) -> None:
         self.zio = zio  # service.zenoh_io.ZenohEndpoints
         self.wheels = wheels  # the estimator's wheel states (joint_states)
-        self.ros2: Any = None  # amrbridge.ros2.endpoints.Ros2Endpoints when ros2.enabled
+        self._ros2: Any = None
+        self._share_odom = False  # the ROS 2 odom is …/odom's bytes
         self.odom = messages.OdometryEncoder(control.frame_id, control.child_frame_id)
         self.status_snapshot: bytes = b"{}"
+        self.poses = 0  # poses published (to whoever listens)
+        self._pending: OdometryStep | None = None  # the newest step not yet published
+        self._flush_scheduled = False
+        self._closed = False
+
+    @property
+    def ros2(self) -> Any:
+        """amrbridge.ros2.endpoints.Ros2Endpoints when ros2.enabled, else None."""
+        return self._ros2
+
+    @ros2.setter
+    def ros2(self, ros: Any) -> None:
+        self._ros2 = ros
+        self._share_odom = ros is not None and ros.odom_encoder.same_bytes_as(self.odom)
+
+    def offer(self, step: OdometryStep, *, now: bool) -> None:
+        """The newest odometry step of a batch of frames (on the loop). A pose is an absolute state, so only
+        the newest is published (latest wins; ``seq`` shows the steps skipped): with ``now`` at the loop's next
+        turn, once however many batches arrive in one wake-up; else by :meth:`flush` (at ``publish_rate``).
+        Never a burst of puts for one batch."""
+        self._pending = step
+        if now and not self._flush_scheduled:
+            self._flush_scheduled = True
+            asyncio.get_running_loop().call_soon(self.flush)
+
+    def flush(self) -> None:
+        """Publish the pending step, if any (on the loop)."""
+        self._flush_scheduled = False
+        step, self._pending = self._pending, None
+        if step is not None and not self._closed:
+            self.pose(step)
 
     def pose(self, step: OdometryStep) -> None:
-        """``…/pose`` (JSON) and ``…/odom`` (CDR nav_msgs/Odometry), each only while someone subscribes."""
+        """``…/pose`` (JSON), ``…/odom`` (CDR nav_msgs/Odometry) and the ROS 2 topics, each only while someone
+        subscribes; the odometry encoded once for both odom keys when their bytes are the same."""
+        self.poses += 1
         zio = self.zio
         p, t = step.pose, step.twist
         if zio.pose_matched:
             zio.pose.put(messages.encode_pose_json(step.stamp, step.seq, p.x, p.y, p.theta, t.vx, t.vy, t.wz))
-        if zio.odom_matched:  # the CDR encode is ~5 µs: skip it while nobody listens
-            zio.odom.put(self.odom.encode(step.stamp, p.x, p.y, p.theta, t.vx, t.vy, t.wz))
-        if self.ros2 is not None:  # odom, tf, joint_states, each only while someone subscribes
-            self.ros2.publish_step(step, self.wheels)
+        odom = None
+        if zio.odom_matched:
+            odom = self.odom.write(step.stamp, p.x, p.y, p.theta, t.vx, t.vy, t.wz)
+            zio.odom.put(odom)
+        if self._ros2 is not None:  # odom, tf, joint_states, each only while someone subscribes
+            self._ros2.publish_step(step, self.wheels, odom_payload=odom if self._share_odom else None)
 
     def snapshot(self, status: bytes) -> None:
         """What ``…/status`` queries are answered with from now on."""
@@ -45,6 +90,7 @@ class Publisher:
         self.zio.wheels.put(wheels)
 
     def close(self) -> None:
+        self._closed = True
         if self.ros2 is not None:  # its tokens go with the amr key space's
             self.ros2.close()
             self.ros2 = None
