@@ -1,0 +1,155 @@
+"""What the Publisher puts per pose and when: the newest step of a batch, once per loop wake-up (latest wins,
+``seq`` shows the gap), never a burst; one odometry encoding for ``amr/<robot>/odom`` and the ROS 2 odom
+when their bytes are the same, two when the configured covariances differ; nothing encoded for a topic
+nobody subscribes to; and the zenoh binding copies a bytearray payload during the put (the encoders' reused
+buffers rely on it)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import time
+from types import SimpleNamespace
+
+import zenoh
+
+from amrbridge.estimator import OdometryStep
+from amrbridge.messages import OdometryEncoder
+from amrbridge.odometry import Pose2D, Twist2D
+from amrbridge.service.publisher import Publisher
+from amrbridge.transport.zenoh_config import loopback_config
+from tests.helpers import free_port, wait_until
+
+CONTROL = SimpleNamespace(frame_id="odom", child_frame_id="base_link")
+
+
+class Recorder:
+    """A declared publisher stand-in: keeps a copy of every payload put."""
+
+    def __init__(self) -> None:
+        self.payloads: list[bytes] = []
+
+    def put(self, payload: bytes | bytearray) -> None:
+        self.payloads.append(bytes(payload))
+
+
+def fake_zio(*, pose: bool = True, odom: bool = True) -> SimpleNamespace:
+    return SimpleNamespace(pose=Recorder(), odom=Recorder(), status=Recorder(), wheels=Recorder(),
+                           pose_matched=pose, odom_matched=odom, close=lambda: None)
+
+
+class FakeRos:
+    def __init__(self, **covariances: object) -> None:
+        self.odom_encoder = OdometryEncoder("odom", "base_link", **covariances)
+        self.calls: list[bytes | None] = []
+
+    def publish_step(self, step, wheels, *, odom_payload=None) -> None:
+        self.calls.append(None if odom_payload is None else bytes(odom_payload))
+
+    def close(self) -> None:
+        pass
+
+
+def step(seq: int, x: float = 0.0) -> OdometryStep:
+    return OdometryStep(stamp=100.0 + seq / 100, seq=seq, pose=Pose2D(x, 2.0, 0.5), twist=Twist2D(0.1, 0.0, 0.2),
+                        dt=0.01, residual=0.0, wheel_residuals=None, wheel_speeds=(0.0, 0.0))
+
+
+async def test_a_batch_publishes_only_its_newest_step_once():
+    zio = fake_zio()
+    pub = Publisher(zio, CONTROL)
+    for seq in (1, 2, 3):  # three batches handed over in one loop turn (as call_soon_threadsafe does)
+        pub.offer(step(seq, x=float(seq)), now=True)
+    assert zio.pose.payloads == []  # nothing yet: the put waits for the loop's next turn
+    await asyncio.sleep(0)
+    await asyncio.sleep(0)
+    assert [json.loads(p)["seq"] for p in zio.pose.payloads] == [3]
+    assert len(zio.odom.payloads) == 1 and pub.poses == 1
+    pub.offer(step(7), now=True)  # a later wake-up: its own put; seq jumps, subscribers see the gap
+    await asyncio.sleep(0)
+    assert [json.loads(p)["seq"] for p in zio.pose.payloads] == [3, 7]
+
+
+async def test_at_publish_rate_only_flush_publishes():
+    zio = fake_zio()
+    pub = Publisher(zio, CONTROL)
+    pub.offer(step(1), now=False)
+    pub.offer(step(2), now=False)
+    await asyncio.sleep(0)
+    assert zio.pose.payloads == []
+    pub.flush()
+    pub.flush()  # nothing new: nothing put
+    assert [json.loads(p)["seq"] for p in zio.pose.payloads] == [2]
+
+
+async def test_nothing_after_close():
+    zio = fake_zio()
+    pub = Publisher(zio, CONTROL)
+    pub.offer(step(1), now=True)
+    pub.close()
+    await asyncio.sleep(0)
+    assert zio.pose.payloads == [] and zio.odom.payloads == []
+
+
+def test_one_odometry_encoding_for_both_odom_keys():
+    zio = fake_zio()
+    pub = Publisher(zio, CONTROL)
+    ros = pub.ros2 = FakeRos()  # the ros2 defaults: the covariances …/odom uses
+    pub.pose(step(4, x=1.5))
+    (amr,) = zio.odom.payloads
+    assert ros.calls == [amr]
+    # the bytes are those of an encoder of its own (covariances, frame ids and values as configured)
+    assert amr == OdometryEncoder("odom", "base_link").encode(100.04, 1.5, 2.0, 0.5, 0.1, 0.0, 0.2)
+
+
+def test_differing_covariances_encode_the_ros2_odom_on_its_own():
+    zio = fake_zio()
+    pub = Publisher(zio, CONTROL)
+    ros = pub.ros2 = FakeRos(pose_covariance=[0.5] * 6)
+    pub.pose(step(1))
+    assert len(zio.odom.payloads) == 1 and ros.calls == [None]  # the endpoints encode it with their encoder
+
+
+def test_no_subscriber_no_encoding():
+    zio = fake_zio(pose=False, odom=False)
+    pub = Publisher(zio, CONTROL)
+    ros = pub.ros2 = FakeRos()
+    pub.pose(step(1))
+    assert zio.pose.payloads == zio.odom.payloads == [] and ros.calls == [None]
+
+
+def test_non_finite_pose_goes_out_as_null_and_nan():
+    zio = fake_zio()
+    pub = Publisher(zio, CONTROL)
+    s = OdometryStep(stamp=1.0, seq=1, pose=Pose2D(math.nan, 0.0, 0.0), twist=Twist2D(), dt=0.01, residual=0.0,
+                     wheel_residuals=None, wheel_speeds=())
+    pub.pose(s)
+    assert json.loads(zio.pose.payloads[0])["x"] is None
+
+
+def test_zenoh_copies_a_bytearray_during_put():
+    """The encoders hand their reused buffer to put and overwrite it for the next pose; that is only safe
+    while the binding copies a bytearray (it keeps bytes by reference). Overwrite right after every put."""
+    port = free_port()
+    a = zenoh.open(loopback_config("peer", listen=[f"tcp/127.0.0.1:{port}"]))
+    b = zenoh.open(loopback_config("peer", connect=[f"tcp/127.0.0.1:{port}"]))
+    try:
+        got: list[bytes] = []
+        sub = b.declare_subscriber("test/publish/copy", lambda s: got.append(s.payload.to_bytes()))
+        pub = a.declare_publisher("test/publish/copy")
+        assert wait_until(lambda: pub.matching_status.matching)
+        time.sleep(0.2)
+        buf = bytearray(724)
+        n = 200
+        for i in range(n):
+            buf[:] = bytes([i % 251]) * len(buf)
+            pub.put(buf)
+            buf[:] = b"\xff" * len(buf)
+        assert wait_until(lambda: len(got) >= n)
+        assert got == [bytes([i % 251]) * len(buf) for i in range(n)]
+        pub.undeclare()
+        sub.undeclare()
+    finally:
+        b.close()
+        a.close()
