@@ -229,7 +229,7 @@ class Bench:
         self._reset()
         drain(self.tx)
         b = self.bridge
-        poses0, frames0, bad0 = b.counters.poses, b.counters.frames, sum(b.counters.bad_frames.values())
+        poses0, frames0, bad0 = b.publisher.poses, b.counters.frames, sum(b.counters.bad_frames.values())
         puts0 = self.naive.puts
         stop = threading.Event()
         sender = None
@@ -275,7 +275,7 @@ class Bench:
         elif variant == "naive":
             published = self.naive.puts - puts0
         else:
-            published = b.counters.poses - poses0
+            published = b.publisher.poses - poses0  # the newest step per batch: fewer than the core's steps
             got = b.counters.frames - frames0
             if got < n:
                 raise RuntimeError(f"{variant}: the bridge saw {got} of {n} frames")
@@ -531,7 +531,7 @@ async def amain(args) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = common.base_parser(__doc__.splitlines()[0])
-    p.add_argument("--configs", default="skid_steer,skid_steer:publish_rate=100,mecanum",
+    p.add_argument("--configs", default="differential,skid_steer,skid_steer:publish_rate=100,mecanum",
                    help="comma-separated config/ names, each optionally :control_key=value;…")
     p.add_argument("--sets", type=int, default=None, help="sets of frames (one per wheel) at maximum rate")
     p.add_argument("--paced-seconds", type=float, default=None)

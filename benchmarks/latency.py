@@ -6,7 +6,8 @@ setpoint frame on the bus. p50 / p99 / max over ~1000 samples each.
   pose carries the stamp of the frame that completed the set, and a separate process (benchmarks/peer.py,
   a plain Zenoh client) records ``time.time()`` as each pose arrives. Latency = receive − stamp: virtual bus →
   FrameReader thread → loop → decode, odometry → Zenoh put → TCP loopback → the subscriber's callback.
-  Twice: one set per 5 ms (light) and one per 1 ms (every wheel at 1 kHz).
+  Twice: one set per 10 ms (100 Hz) and one per 1 ms (every wheel at 1 kHz); beside each, the machine's own
+  wake-up jitter (a sleeping thread's lateness) measured in the same run.
 - ``cmd``: a separate process puts cmd_vel (a new vx each time, at random phase); the bridge runs with its
   simulator; a second virtual-bus object on the same channel in the bridge's process records the setpoint
   frames (python-can stamps them as the bridge sends). Latency = stamp of the first setpoint frame carrying
@@ -229,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     p = common.base_parser(__doc__.splitlines()[0])
     p.add_argument("--config", default="skid_steer")
     p.add_argument("--samples", type=int, default=None)
-    p.add_argument("--pose-intervals", default=None, help="seconds between encoder sets (default 0.005,0.001)")
+    p.add_argument("--pose-intervals", default=None, help="seconds between encoder sets (default 0.01,0.001: 100 Hz and 1 kHz)")
     p.add_argument("--control-rates", default=None, help="bridge control_rate values [Hz] (default 50,1000)")
     args = p.parse_args(argv)
     common.limit_blas_threads(args.blas_threads or None)
@@ -237,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
         args.samples = args.samples or 20
         args.pose_intervals = args.pose_intervals or "0.002"
         args.control_rates = args.control_rates or "1000"
-    args.pose_intervals = args.pose_intervals or "0.005,0.001"
+    args.pose_intervals = args.pose_intervals or "0.01,0.001"
     args.control_rates = args.control_rates or "50,1000"
     args.samples = args.samples or 1000
     args.pose_intervals = [float(x) for x in args.pose_intervals.split(",")]

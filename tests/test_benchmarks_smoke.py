@@ -18,9 +18,9 @@ BENCH = ROOT / "benchmarks"
 
 # benchmark → figures it must print (a prefix of the name is enough)
 EXPECTED = {
-    "ingest": ["skid_steer.max.direct.cpu_per_frame", "skid_steer.max.naive.cpu_per_frame",
-               "skid_steer.max.ratio.naive_over_direct", "skid_steer.paced.e2e.cpu_per_frame",
-               "breakdown.skid_steer.step.forward", "profile.skid_steer.",
+    "ingest": ["differential.max.direct.cpu_per_frame", "differential.max.naive.cpu_per_frame",
+               "differential.max.ratio.naive_over_direct", "differential.paced.e2e.cpu_per_frame",
+               "breakdown.differential.step.forward", "profile.differential.",
                "core.mecanum.fused.cpu_per_frame", "core.mecanum.ratio.generic_over_fused"],
     "latency": ["pose.every_2ms.p99", "cmd.control_1000hz.p99"],
     "bench_replay": ["replay.file.frames_per_s", "cantools.memory.frames_per_s", "ratio.replay_over_cantools",
@@ -29,7 +29,10 @@ EXPECTED = {
     "soak": ["dropped_frames", "rss_slope", "frames_consumed_per_s"],
     "fleet": ["n1.poses_per_s_per_robot.min", "n1.lost", "max_n_sustained"],
     "ros2": ["publish.today.max.cpu_per_pose", "publish.ros2.max.cpu_per_pose", "publish.ros2_extra.paced",
-             "ratio.max.ros2_over_today", "encode.odometry", "encode.tf", "encode.joint_states", "check.received"],
+             "ratio.max.ros2_over_today", "encode.odometry.rosbags", "encode.odometry.compiled", "encode.tf.ratio",
+             "encode.joint_states.compiled", "check.received"],
+    "saturated": ["sender.cpu_pct", "bridge.share_pct", "bridge@100hz.share_pct", "naive.share_pct",
+                  "ratio.naive_over_bridge"],
 }
 
 
