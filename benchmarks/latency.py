@@ -230,7 +230,8 @@ def main(argv: list[str] | None = None) -> int:
     p = common.base_parser(__doc__.splitlines()[0])
     p.add_argument("--config", default="skid_steer")
     p.add_argument("--samples", type=int, default=None)
-    p.add_argument("--pose-intervals", default=None, help="seconds between encoder sets (default 0.01,0.001: 100 Hz and 1 kHz)")
+    p.add_argument("--pose-intervals", default=None,
+                   help="seconds between encoder sets (default 0.01,0.001: 100 Hz and 1 kHz)")
     p.add_argument("--control-rates", default=None, help="bridge control_rate values [Hz] (default 50,1000)")
     args = p.parse_args(argv)
     common.limit_blas_threads(args.blas_threads or None)
