@@ -21,7 +21,7 @@ import struct
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from rosbags.typesys.store import Nodetype
+from rosbags.interfaces import Nodetype
 
 __all__ = ["CompiledMessage"]
 
