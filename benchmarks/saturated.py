@@ -8,6 +8,9 @@ unmatched. A sender thread puts the frames on a python-can virtual bus (``--fram
 
 - ``bridge``: ``control.publish_rate`` unset: the newest pose of a batch, once per loop wake-up;
 - ``bridge@100hz``: ``publish_rate: 100``;
+- ``bridge_fd``, ``bridge_fd@100hz``: the same, but the frames come from a **sender process** over a socket
+  the loop reads with an fd callback (``loop.add_reader``), as on SocketCAN: no sender thread and no reader
+  thread in the bridge's process, so no GIL contention; the whole process CPU is the bridge's;
 - ``naive``: ingest.py's naive pipeline (Notifier, cantools decode, numpy lstsq, one JSON put per frame);
 - ``sender``: the sender thread alone on a bus nobody reads (the share every variant above includes).
 
@@ -20,8 +23,14 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
 import threading
 import time
+from pathlib import Path
 
 import common
 import ingest
@@ -56,10 +65,75 @@ async def run_sender(cfg, sets, rate) -> float:
     return 100.0 * clk.process / clk.wall
 
 
-async def run_bridge(cfg, sets, rate, idle_s: float) -> dict[str, float]:
+_FRAME = struct.Struct("<IB8sd")  # arbitration id, dlc, data, timestamp
+
+_SENDER = r"""
+import os, socket, struct, sys, time
+fd, path, rate, per_set = int(sys.argv[1]), sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
+sock = socket.socket(fileno=fd)
+data = open(path, "rb").read()
+size = struct.calcsize("<IB8sd") * per_set
+sets = [data[i:i + size] for i in range(0, len(data), size)]
+start = time.perf_counter()
+for j, chunk in enumerate(sets):
+    delay = start + j / rate - time.perf_counter()
+    if delay > 0:
+        time.sleep(delay)
+    for k in range(0, len(chunk), 21):
+        sock.send(chunk[k:k + 21])
+sock.close()
+"""
+
+
+def socket_bus():
+    """A python-can bus over one end of a SOCK_SEQPACKET socketpair (one datagram per frame): it has a
+    file descriptor, so FrameReader reads it with an fd callback on the loop, as it reads SocketCAN."""
+    import can
+
+    class SocketBus(can.BusABC):
+        def __init__(self, sock: socket.socket) -> None:
+            self.sock = sock
+            sock.setblocking(False)
+            super().__init__(channel="socketpair")
+
+        def fileno(self) -> int:
+            return self.sock.fileno()
+
+        def _recv_internal(self, timeout):
+            try:
+                raw = self.sock.recv(64)
+            except BlockingIOError:
+                return None, False
+            if not raw:
+                raise can.CanOperationError("the sender closed the socket")
+            arb, dlc, data, ts = _FRAME.unpack(raw)
+            return can.Message(arbitration_id=arb, dlc=dlc, data=data[:dlc], timestamp=ts,
+                               is_extended_id=arb > 0x7FF), False
+
+        def send(self, msg, timeout=None) -> None:  # pragma: no cover - the bridge sends on its own bus
+            pass
+
+        def shutdown(self) -> None:
+            self.sock.close()
+            super().shutdown()
+
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    return SocketBus(a), b
+
+
+def frames_file(sets, path: Path) -> None:
+    with path.open("wb") as f:
+        for s in sets:
+            for m in s:
+                f.write(_FRAME.pack(m.arbitration_id, m.dlc, bytes(m.data).ljust(8, b"\0"), m.timestamp))
+
+
+async def run_bridge(cfg, sets, rate, idle_s: float, *, fd: bool = False,
+                     path: Path | None = None) -> dict[str, float]:
     import can
 
     from amrbridge import Bridge
+    from amrbridge.can.bus import FrameReader
 
     n = sum(len(s) for s in sets)
     async with Bridge(cfg) as bridge:
@@ -78,14 +152,28 @@ async def run_bridge(cfg, sets, rate, idle_s: float) -> dict[str, float]:
                 await asyncio.sleep(idle_s)
             frames0, poses0 = bridge.counters.frames, pub.poses
             stop = threading.Event()
-            sender = threading.Thread(target=ingest.send_frames, args=(tx, sets, rate, stop), daemon=True)
+            if fd:  # frames from another process, read by an fd callback on the loop
+                bus, theirs = socket_bus()
+                reader = FrameReader(bus, bridge._on_frames)  # noqa: SLF001 - the reader callback, as ingest.py
+                reader.start()
+                sender = subprocess.Popen([sys.executable, "-c", _SENDER, str(theirs.fileno()), str(path),
+                                           str(rate), str(len(sets[0]))], pass_fds=[theirs.fileno()])
+                theirs.close()
+            else:
+                sender = threading.Thread(target=ingest.send_frames, args=(tx, sets, rate, stop), daemon=True)
             with CpuClock() as clk:
-                sender.start()
+                if not fd:
+                    sender.start()
                 end = time.monotonic() + 60 + len(sets) / rate
                 while bridge.counters.frames - frames0 < n and time.monotonic() < end:
                     await asyncio.sleep(0.01)
             stop.set()
-            sender.join(10)
+            if fd:
+                sender.wait(10)
+                reader.stop()
+                bus.shutdown()
+            else:
+                sender.join(10)
             frames, poses = bridge.counters.frames - frames0, pub.poses - poses0
             await asyncio.sleep(0.5)
             counts = (await peer.ask("r"))["counts"]
@@ -144,8 +232,11 @@ async def amain(args) -> int:
     base = dataclasses.replace(base, ros2=dataclasses.replace(base.ros2, enabled=True, enable_odom_tf=True,
                                                               publish_joint_states=True))
     sets, rate = frame_sets(base, args.frames_per_s, args.seconds)
-    variants = {"bridge": base, "bridge@100hz": dataclasses.replace(
-        base, control=dataclasses.replace(base.control, publish_rate=100.0))}
+    at100 = dataclasses.replace(base, control=dataclasses.replace(base.control, publish_rate=100.0))
+    variants = {"bridge": base, "bridge@100hz": at100, "bridge_fd": base, "bridge_fd@100hz": at100}
+    tmp = tempfile.TemporaryDirectory()
+    path = Path(tmp.name) / "frames.bin"
+    frames_file(sets, path)
     out: dict[str, dict[str, list[float]]] = {}
     for r in range(args.runs):
         order = ["sender", *variants, "naive"]
@@ -158,15 +249,18 @@ async def amain(args) -> int:
             else:
                 cfg = common.bench_config("differential", port=common.free_port())
                 cfg = dataclasses.replace(variants[v], can=cfg.can, zenoh=cfg.zenoh)
-                res = await run_bridge(cfg, sets, rate, idle_s=min(1.0, args.seconds))
+                res = await run_bridge(cfg, sets, rate, idle_s=min(1.0, args.seconds), fd=v.startswith("bridge_fd"),
+                                       path=path)
             for k, val in res.items():
                 out.setdefault(v, {}).setdefault(k, []).append(val)
     snd = out["sender"]["cpu_pct"]
     load = f"{args.frames_per_s:g} frames/s paced, differential, 5 topics subscribed"
     rep.figure("sender.cpu_pct", snd, "%", load=load, note="the sender thread alone (in every variant)")
+    tmp.cleanup()
     for v in (*variants, "naive"):
         r = out[v]
-        share = [c - s for c, s in zip(r["cpu_pct"], snd, strict=True)]
+        # the fd variants' sender is another process: their whole process CPU is the bridge's
+        share = r["cpu_pct"] if v.startswith("bridge_fd") else [c - s for c, s in zip(r["cpu_pct"], snd, strict=True)]
         rep.figure(f"{v}.share_pct", share, "%", load=load, note="of one core, minus the sender; target <= 3")
         rep.figure(f"{v}.cpu_pct", r["cpu_pct"], "%", load=load, note="process CPU incl. the sender")
         rep.figure(f"{v}.poses_per_s", r["poses_per_s"], "1/s", load=load)
@@ -174,8 +268,8 @@ async def amain(args) -> int:
             rep.figure(f"{v}.idle_pct", r["idle_pct"], "%", note="the bridge running, no frames")
             rep.figure(f"{v}.received_pct", r["received_pct"], "%", note="poses the subscriber got on every key")
         if v != "naive":
-            rep.figure(f"ratio.naive_over_{v}", [(n - s) / max(1e-9, b - s) for n, b, s in
-                                                 zip(out["naive"]["cpu_pct"], r["cpu_pct"], snd, strict=True)],
+            rep.figure(f"ratio.naive_over_{v}", [(n - s) / max(1e-9, b) for n, b, s in
+                                                 zip(out["naive"]["cpu_pct"], share, snd, strict=True)],
                        "x", note="share of a core, same run")
     rep.table("saturated bus: the bridge's share of one core, every topic subscribed")
     return 0
