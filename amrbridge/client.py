@@ -215,7 +215,9 @@ class Verdict:
             outcome = "bad"
         else:
             outcome = "unknown"
-        return cls(outcome, sent, accepted, refused, bad, state, after.get("state_reason"), after.get("last_error"))
+        err = after.get("last_error")  # {"text", "source", "age"} from a bridge that stamps it, or a plain string
+        text = err.get("text") if isinstance(err, dict) else err
+        return cls(outcome, sent, accepted, refused, bad, state, after.get("state_reason"), text)
 
     def describe(self) -> str:
         if self.outcome == "unmatched":

@@ -162,3 +162,11 @@ def test_sim_channel_vcan0_means_socketcan(capsys):
     assert "NO OTHER PROCESS" not in err
     assert code == 2
     assert config_of(args).can.interface == "virtual"  # the config itself is unchanged
+
+
+def test_frames_sends_nothing_to_the_passive_castors_node(capsys, castor):
+    # amr_drive ids: SETPOINT_n = 0x100 + node (nodes 1, 2, 3 in wheel order); the castor (node 3) has no drive
+    code, out, err = run(capsys, "frames", "--config", castor, "--vx=0.3", "--vy=0", "--wz=0", "--no-limits")
+    assert code == 0, err
+    ids = {line.split()[2].split("#")[0] for line in out.splitlines()}
+    assert ids == {"101", "102"}, out

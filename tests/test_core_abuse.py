@@ -57,7 +57,7 @@ def test_a_corrupt_state_file_problem_is_reported_and_the_estop_engaged():
     core, drive, clock = make()
     core.restore_estop("state file /x/state.json: not an amrbridge state file of version 1; e-stop kept engaged")
     started(core, clock, drive)
-    assert core.state is State.ESTOP and "state file /x/state.json" in core.status()["last_error"]
+    assert core.state is State.ESTOP and "state file /x/state.json" in core.status()["last_error"]["text"]
 
 
 # ---------------------------------------------------------------------------------------------- 2 e-stop flood

@@ -210,3 +210,25 @@ def test_refusal_detail_is_for_people_the_reason_for_counting():
     refused = core.on_cmd_vel(cmd(0.0, 0.4), JSON, clock.t).refused
     assert refused.reason is Refusal.INFEASIBLE and str(refused).startswith("infeasible: ")
     assert math.isclose(core.model.infeasibility([0.0, 0.4, 0.0]), 0.4 * math.sqrt(2))
+
+
+def test_last_error_has_a_source_and_an_age_and_clears_when_its_condition_clears():
+    # a refused command sets it (source cmd_vel, aged by the core's clock); an admitted command clears it
+    core, drive, clock = make(unlimited(test_config()))
+    assert core.status()["last_error"] is None
+    core.on_cmd_vel(cmd(0.3, 0.05), JSON, clock.t)  # sideways on a differential drive: refused
+    err = core.status()["last_error"]
+    assert err["source"] == "cmd_vel" and "refused" in err["text"]
+    run(core, drive, clock, 0.5)  # no command: the error stays, 0.5 s older
+    assert core.status()["last_error"]["age"] == pytest.approx(0.5, abs=0.03)
+    core.on_cmd_vel(cmd(0.3), JSON, clock.t)
+    assert core.status()["last_error"] is None
+    # a corrupted frame sets it (source frame); the next odometry step clears it
+    frames = drive.feedback(clock.advance(0.02), 0.02)
+    bad = frames[0]
+    bad.data = bytearray(bad.data)
+    bad.data[-1] ^= 0xFF  # amr_drive's CRC no longer matches
+    core.on_frames([bad], clock.t)
+    assert core.status()["last_error"]["source"] == "frame"
+    run(core, drive, clock, 0.1)
+    assert core.status()["last_error"] is None

@@ -242,7 +242,7 @@ class Bridge:
         except OSError as exc:
             detail = f"state file {sf.path}: cannot be written ({exc}): the e-stop will not survive a restart"
             log.error("%s", detail)
-            self.core.last_error = detail
+            self.core.report_error("state_file", detail)
             return
         self._saved_estop = estop
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from amrbridge.can.protocol import FrameError, Protocol
 from amrbridge.config import Config
+from amrbridge.kinematics.wheels import WheelType
 from amrbridge.safety import Action, Admission, CommandGate, GateOutput, Refusal, Refused
 
 
@@ -39,6 +40,8 @@ class CommandPath:
         self._counter = [0] * n
         self._estop_counter = 0
         self._steerable = [i in self.model.steer_indices for i in range(n)]
+        # passive wheels (castor, spherical) have no drive behind them: nothing is sent to their node
+        self._driven = [w.type not in (WheelType.CASTOR, WheelType.SPHERICAL) for w in self.model.wheels]
         self.commanded: tuple[float, ...] = (0.0,) * n  # wheel speeds last built [rad/s]
         self.notes: tuple[str, ...] = ()  # the gate stages that acted on the last step
 
@@ -73,6 +76,8 @@ class CommandPath:
             if self._steerable[i]:
                 heading = float(steering[k])
                 k += 1
+            if not self._driven[i]:
+                continue
             try:
                 frames.extend(self.protocol.encode_setpoint(i, speed, heading, counter=self._counter[i]))
             except FrameError as exc:
@@ -90,7 +95,8 @@ class CommandPath:
             frames.extend(self.protocol.encode_estop(counter=self._estop_counter))
             self._estop_counter = (self._estop_counter + 1) & 0xF
         for i in range(self.model.n_wheels):
-            frames.extend(self.protocol.encode_setpoint(i, 0.0, None, counter=self._counter[i]))
+            if self._driven[i]:
+                frames.extend(self.protocol.encode_setpoint(i, 0.0, None, counter=self._counter[i]))
         self._advance()
         self.commanded = (0.0,) * self.model.n_wheels
         return frames
@@ -99,7 +105,8 @@ class CommandPath:
         """Enable (ODrive closed-loop control, amr_drive velocity mode) or disable every drive."""
         frames: list[Any] = []
         for i in range(self.model.n_wheels):
-            frames.extend(self.protocol.encode_enable(i, on, counter=self._counter[i]))
+            if self._driven[i]:
+                frames.extend(self.protocol.encode_enable(i, on, counter=self._counter[i]))
         self._advance()
         return frames
 

@@ -113,7 +113,10 @@ class BridgeCore:
         self.revision = 0  # bumped on every state change (the shell refreshes its status snapshot)
         self.faults: dict[FaultKey, str] = {}
         self.flags: dict[str, SlipFlag] = {}  # slip checks flagged (or latched) right now, by check name
+        # the latest problem, what it came from and when (``now``); cleared when its condition clears
         self.last_error: str | None = None
+        self._error_source: str | None = None
+        self._error_at = -math.inf
         self.estop = False
         self.instance: str | None = None  # this process' id (the shell sets it; in …/status)
         self.clock = FrameClock(max(0.5, 2 * ctl.feedback_timeout))
@@ -162,6 +165,24 @@ class BridgeCore:
         if target is not State.RUNNING:
             self._enabled = False  # re-enable the drives when running again
 
+    def report_error(self, source: str, detail: str) -> None:
+        """The latest problem. ``source`` says what clears it: a fault key (the fault clears), ``cmd_vel`` (a
+        command is admitted), ``frame`` / ``clock`` (an odometry step), ``send`` (a send without errors),
+        ``slip:<check>`` (the check passes), ``estop`` (an e-stop clear)."""
+        self.last_error, self._error_source, self._error_at = detail, source, self._now
+
+    def _error_cleared(self, source: str) -> None:
+        if self._error_source == source:
+            self.last_error, self._error_source = None, None
+
+    def last_error_doc(self) -> dict[str, Any] | None:
+        """``last_error`` for ``…/status``: its text, its source and its age [s], or None once cleared."""
+        if self.last_error is None:
+            return None
+        age = self._now - self._error_at
+        return {"text": self.last_error, "source": self._error_source,
+                "age": round(age, 3) if math.isfinite(age) else None}
+
     def _raise(self, key: FaultKey, detail: str) -> None:
         if key not in self.faults:
             log.error("%s", detail)
@@ -169,12 +190,13 @@ class BridgeCore:
             rec = self._open_faults[key] = FaultRecord(str(key), detail, self._now)
             self.history.append(rec)
         self.faults[key] = detail
-        self.last_error = detail
+        self.report_error(str(key), detail)
 
     def _clear(self, key: FaultKey) -> bool:
         """Clear a fault (True if it was raised); its history record gets its end."""
         if self.faults.pop(key, None) is None:
             return False
+        self._error_cleared(str(key))
         rec = self._open_faults.pop(key, None)
         if rec is not None:
             rec.end = self._now
@@ -187,7 +209,7 @@ class BridgeCore:
         self.estop = True
         if problem is not None:
             log.error("%s", problem)
-            self.last_error = problem
+            self.report_error("estop", problem)
 
     def start(self, now: float) -> None:
         """The bus and Zenoh are up: wait for feedback; the feedback and heartbeat timeouts count from ``now``."""
@@ -227,11 +249,13 @@ class BridgeCore:
                                 msg.data, stamp, now)
             except (FrameError, ImplausibleFeedback) as exc:
                 c.bad_frames[exc.reason] += 1
-                self.last_error = str(exc)
+                self.report_error("frame", str(exc))
                 continue
             c.feedback += 1
             if step is not None:
                 self._on_step(step, now)
+                if self._error_source in ("frame", "clock"):  # odometry runs again
+                    self._error_cleared(self._error_source)
                 if steps is None:
                     steps = [step]
                 else:
@@ -244,7 +268,7 @@ class BridgeCore:
         detail = (f"CAN frame timestamps stepped by {self.clock.last_step:+.3f} s against the receive time: "
                   "wheels re-baselined (no pose jump)")
         log.warning("%s", detail)
-        self.last_error = detail
+        self.report_error("clock", detail)
         self.feedback.rebaseline()
 
     def _on_step(self, step: OdometryStep, now: float) -> None:
@@ -291,13 +315,14 @@ class BridgeCore:
         if latch is not None:
             flag = latch.update(now, flag)
         if flag is None:
-            self.flags.pop(check, None)
+            if self.flags.pop(check, None) is not None:
+                self._error_cleared(f"slip:{check}")
         else:
             if check not in self.flags:
                 log.warning("slip check %s: %s", check, flag.detail)
                 self.counters.slip[check] += 1
             self.flags[check] = flag
-            self.last_error = flag.detail
+            self.report_error(f"slip:{check}", flag.detail)
         if latch is not None:
             key = FaultKey(Fault.SLIP, check)
             if flag is not None:
@@ -335,11 +360,11 @@ class BridgeCore:
         c = self.counters
         if verdict.bad is not None:
             c.bad_commands[verdict.bad] += 1
-            self.last_error = f"cmd_vel: bad payload ({verdict.bad})"
+            self.report_error("cmd_vel", f"cmd_vel: bad payload ({verdict.bad})")
             return verdict
         if verdict.refused is not None:
             c.refused_commands[verdict.refused.reason.value] += 1
-            self.last_error = f"cmd_vel refused: {verdict.refused}"
+            self.report_error("cmd_vel", f"cmd_vel refused: {verdict.refused}")
             return verdict
         timeout = self.config.control.cmd_vel_timeout
         if verdict.expired or (timeout > 0 and now - born > timeout):
@@ -349,6 +374,7 @@ class BridgeCore:
             c.stale_commands += 1
             return Verdict(command=verdict.command)
         c.commands += 1
+        self._error_cleared("cmd_vel")  # the operator's commands are accepted again
         self.command, self._cmd_time = verdict.command, born
         return Verdict(command=verdict.command, wake=self.immediate_commands and self.state is State.RUNNING)
 
@@ -384,9 +410,11 @@ class BridgeCore:
         if action is messages.EstopAction.CLEAR:
             self.estop = False
             self.command = None
+            self._error_cleared("estop")
             for check, latch in self._latches.items():
                 latch.clear()
                 self.flags.pop(check, None)
+                self._error_cleared(f"slip:{check}")
                 self._clear(FaultKey(Fault.SLIP, check))
             self._update_state(Reason.ESTOP_CLEARED)
             return []
@@ -403,7 +431,7 @@ class BridgeCore:
         self._update_state(Reason.FAULT)
 
     def on_link_retry_failed(self, detail: str) -> None:
-        self.last_error = detail
+        self.report_error(str(BUS), detail)
 
     def on_link_up(self) -> None:
         """The bus is open again: counters and wheel baselines forgotten, odometry resumes without a jump."""
@@ -418,7 +446,9 @@ class BridgeCore:
         self.counters.setpoint_frames += frames
         if errors:
             self.counters.send_errors += len(errors)
-            self.last_error = errors[-1]
+            self.report_error("send", errors[-1])
+        elif frames:
+            self._error_cleared("send")
 
     # ------------------------------------------------------------------ output
     def tick(self, now: float) -> list[Any]:
@@ -447,7 +477,7 @@ class BridgeCore:
             step = self.path.step(np.array([cmd.vx, cmd.vy, cmd.wz]), dt, flagged=self._flagged_actions())
             if step.refused is not None:
                 self.counters.refused_commands[step.refused.reason.value] += 1
-                self.last_error = f"command refused: {step.refused}"
+                self.report_error("cmd_vel", f"command refused: {step.refused}")
                 self.command = None
             frames.extend(step.frames)
         return frames
@@ -502,7 +532,7 @@ class BridgeCore:
             "instance": self.instance,
             "drive": self.model.name,
             "counters": self.counters.as_dict(),
-            "last_error": self.last_error,
+            "last_error": self.last_error_doc(),
             "faults": self.fault_reasons,
             "fault_history": [r.as_dict() for r in self.history],
             "checks": {"estop": self.estop,

@@ -32,7 +32,7 @@ TWIST_SCHEMA = {"type": "object", "properties": {k: {"type": "number"} for k in 
 WHEELS_SCHEMA = {"type": "object", "additionalProperties": {"type": "object", "properties": {
     k: {"type": ["number", "null"]} for k in ("speed", "position", "steering", "age")}}}
 STATUS_SCHEMA = {"type": "object", "properties": {"state": {"type": "string"}, "state_reason": {"type": "string"},
-                                                  "last_error": {"type": ["string", "null"]},
+                                                  "last_error": {"type": ["object", "string", "null"]},
                                                   "counters": {"type": "object"}, "faults": {"type": "object"}}}
 
 
