@@ -48,18 +48,6 @@ def is_loopback(endpoint: str) -> bool:
     return is_loopback_endpoint(parse_endpoint(endpoint, path="endpoint", listen=False))
 
 
-def _has_access_control(config: Any) -> bool:
-    """The user's file authenticates (usrpwd, or TLS with a client certificate)."""
-    def get(key: str) -> Any:
-        try:
-            return json.loads(config.get_json(key))
-        except Exception:
-            return None
-    usr = get("transport/auth/usrpwd/user")
-    tls = get("transport/link/tls/connect_certificate") or get("transport/link/tls/root_ca_certificate")
-    return bool(usr or tls)
-
-
 def endpoints_of(config: Config) -> list[str]:
     """Where a client reaches the bridge of a robot config: its connect endpoints when it is a client, else
     where it listens (a wildcard host is reached on loopback)."""
@@ -83,7 +71,7 @@ def client_config(connect: Sequence[str] = (), zenoh_config: Path | None = None,
     import zenoh
 
     from amrbridge.transport import ZenohSettings, build_config
-    from amrbridge.transport.zenoh_config import init_logging
+    from amrbridge.transport.zenoh_config import has_access_control, init_logging
 
     init_logging("off")  # our own one-line errors instead of zenoh's Rust log lines (RUST_LOG still wins)
     for i, e in enumerate(connect):
@@ -107,7 +95,7 @@ def client_config(connect: Sequence[str] = (), zenoh_config: Path | None = None,
     config.insert_json5("timestamping/enabled", "true")
     endpoints = json.loads(config.get_json("connect/endpoints")) or []
     remote = [e for e in endpoints if not is_loopback(e)]
-    if remote and warn is not None and not _has_access_control(config):
+    if remote and warn is not None and not has_access_control(config):
         warn(f"{', '.join(remote)} is not loopback and this session has no authentication (no usrpwd user or "
              "TLS certificate): anyone on that network can do what it does (see config/zenoh/README.md)")
     return config

@@ -369,3 +369,31 @@ async def test_callback_to_asyncio_queue(peer_and_client):
             pytest.fail("no sample reached the event loop")
     finally:
         sub.undeclare()
+
+
+def test_a_remote_endpoint_without_access_control_is_accepted_with_a_warning(caplog, monkeypatch):
+    import logging
+
+    import zenoh
+
+    from amrbridge.transport.zenoh_config import unprotected_endpoints
+
+    cfg = zenoh.Config()
+    cfg.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0", "tcp/192.0.2.7:7447"]')  # TEST-NET: never opened
+    assert unprotected_endpoints(cfg) == ["tcp/192.0.2.7:7447"]
+    cfg.insert_json5("transport/auth/usrpwd/user", '"robot"')  # an authenticated session: nothing to say
+    assert unprotected_endpoints(cfg) == []
+    loop_only = zenoh.Config()
+    loop_only.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+    assert unprotected_endpoints(loop_only) == []
+    # open_session says it and opens anyway; zenoh.open is stubbed: no traffic ever leaves loopback in a test
+    from amrbridge.transport import zenoh_config
+
+    opened = []
+    monkeypatch.setattr(zenoh_config.zenoh, "open", lambda config: opened.append(config) or "session")
+    remote = zenoh.Config()
+    remote.insert_json5("connect/endpoints", '["tcp/192.0.2.7:7447"]')
+    with caplog.at_level(logging.WARNING, logger="amrbridge.transport.zenoh_config"):
+        assert zenoh_config.open_session(remote) == "session"
+    assert opened == [remote]
+    assert any("192.0.2.7" in r.getMessage() and "not loopback" in r.getMessage() for r in caplog.records)

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import ipaddress
 import json
+import logging
 import re
 import threading
 from collections.abc import Mapping, Sequence
@@ -49,6 +50,8 @@ from amrbridge.schema import Checked, Invalid, Rule, one_of, spec
 if TYPE_CHECKING:
     from amrbridge.yamldoc import YamlDoc
 
+log = logging.getLogger(__name__)
+
 __all__ = [
     "DEFAULT_LISTEN",
     "MODES",
@@ -56,8 +59,10 @@ __all__ = [
     "build_config",
     "from_mapping",
     "init_logging",
+    "has_access_control",
     "is_loopback_endpoint",
     "loopback_config",
+    "unprotected_endpoints",
     "open_session",
     "parse_endpoint",
 ]
@@ -312,6 +317,30 @@ def loopback_config(mode: str = "peer", listen: Sequence[str] = (),
     return config
 
 
+def has_access_control(config: zenoh.Config) -> bool:
+    """The config authenticates its sessions (usrpwd, TLS certificates) or a router enforces an ACL."""
+    def get(key: str) -> Any:
+        try:
+            return json.loads(config.get_json(key))
+        except Exception:  # noqa: BLE001 - a key this zenoh version does not know
+            return None
+    return bool(get("transport/auth/usrpwd/user") or get("transport/link/tls/connect_certificate")
+                or get("transport/link/tls/root_ca_certificate") or get("access_control/enabled"))
+
+
+def unprotected_endpoints(config: zenoh.Config) -> list[str]:
+    """The listen and connect endpoints that leave this machine, when nothing controls who may use them."""
+    endpoints: list[str] = []
+    for key in ("listen/endpoints", "connect/endpoints"):
+        try:
+            value = json.loads(config.get_json(key)) or []
+        except (zenoh.ZError, ValueError):
+            value = []
+        endpoints += [e for e in value if isinstance(e, str)]  # (a per-mode mapping is the user's own file)
+    remote = [e for e in endpoints if not _is_loopback_endpoint(e)]
+    return [] if not remote or has_access_control(config) else remote
+
+
 def open_session(settings: ZenohSettings | zenoh.Config) -> zenoh.Session:
     """Open a session (blocking; a few ms, longer in client mode while it connects).
 
@@ -320,6 +349,11 @@ def open_session(settings: ZenohSettings | zenoh.Config) -> zenoh.Session:
     From asyncio, call it as ``await asyncio.to_thread(open_session, settings)``.
     """
     config = settings if isinstance(settings, zenoh.Config) else build_config(settings)
+    remote = unprotected_endpoints(config)
+    if remote:  # accepted (a robot is reached over its network), but said
+        log.warning("zenoh endpoint(s) %s are not loopback and nothing authenticates the session (no usrpwd, TLS "
+                    "or access control): anyone on that network can command this robot (config/zenoh/README.md)",
+                    ", ".join(remote))
     try:
         listen = json.loads(config.get_json("listen/endpoints"))
         connect = json.loads(config.get_json("connect/endpoints"))
