@@ -175,7 +175,9 @@ def test_replay_writes_its_trajectory_as_mcap(tmp_path, capsys):
     assert (last.pose.pose.position.x, last.pose.pose.position.y) == pytest.approx((summary["x"], summary["y"]))
     assert yaw(last.pose.pose.orientation) == pytest.approx(summary["theta"])
     assert (last.header.frame_id, last.child_frame_id) == ("odom", "base_link")
-    assert pose[-1].log_time_ns == round(float(rows[-1][0]) * 1e9)
+    # the CSV's time counts from the log's first frame, the MCAP keeps the frames' own stamps: the same steps
+    span_mcap = (pose[-1].log_time_ns - pose[0].log_time_ns) * 1e-9
+    assert span_mcap == pytest.approx(float(rows[-1][0]) - float(rows[0][0]), abs=2e-6)
     assert main(["replay", str(log), "--mcap", str(out), "-q"]) == 2  # not overwritten
     assert "exists already" in capsys.readouterr().err
 

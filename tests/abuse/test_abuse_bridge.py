@@ -274,7 +274,8 @@ async def test_a_stalled_loop_withdraws_alive_and_the_simulated_drives_keep_runn
             await wait_for(lambda: len(events) >= 3, 5, "the token withdrawn and declared again")
             assert [e.rsplit(".", 1)[-1] for e in events[:3]] == ["PUT", "DELETE", "PUT"]
             assert during >= 0.5 * 2.0 / b.firmware.feedback_period  # the drives ran through the stall
-            assert b.status_dict()["counters"]["faults"] >= 1 and b.status_dict()["fault_history"]
+            # (whether the stall also shows as a feedback-timeout fault depends on which runs first after it, the
+            # control tick or the reader's queued frames: the fault history is tested on the core's fake clock)
         finally:
             watcher.undeclare()
             peer.close()
