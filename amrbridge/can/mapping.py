@@ -3,11 +3,17 @@
 ::
 
     protocol:
-      profile: amr_drive          # amr_drive | odrive | vesc | custom
+      profile: amr_drive          # amr_drive | odrive | vesc | cia402 | custom
       dbc: null                   # required for custom; a relative path is relative to the YAML file
       wheels:                     # every drive wheel, by name (default: node ids 1..n in wheel order)
         left:  {node_id: 1, gear_ratio: 1.0, invert: false, ticks_per_rev: 4096}
         right: {node_id: 2, invert: true}
+
+    protocol:                     # CiA 402 drives (CANopen): the DBC is generated from each drive's EDS/DCF
+      profile: cia402
+      host_node_id: 127           # the bridge's own node id: its heartbeat, which the drives watch
+      wheels:
+        left:  {node_id: 1, ticks_per_rev: 4096, gear_ratio: 10, mode: pv, eds: vendor.eds, velocity_factor: 60}
 """
 
 from __future__ import annotations
@@ -21,10 +27,12 @@ from amrbridge.errors import ConfigError
 from amrbridge.kinematics.model import DriveModel
 from amrbridge.kinematics.wheels import WheelType
 
-PROFILES = ("amr_drive", "odrive", "vesc", "custom")
-_KEYS = {"profile", "dbc", "wheels"}
+PROFILES = ("amr_drive", "odrive", "vesc", "cia402", "custom")
+_KEYS = {"profile", "dbc", "wheels", "host_node_id"}
 _LINK_KEYS = {"node_id": int, "gear_ratio": float, "invert": bool, "steering": bool, "ticks_per_rev": int,
-              "pole_pairs": int, "messages": dict}
+              "pole_pairs": int, "messages": dict, "eds": str, "mode": str, "velocity_factor": float}
+#: cia402: the host's node id when the config gives none
+DEFAULT_HOST_NODE_ID = 127
 #: Encoder resolution assumed when the mapping gives none (ticks per motor revolution; × gear ratio per wheel rev).
 DEFAULT_TICKS_PER_REV = 4096
 
@@ -104,11 +112,36 @@ def protocol_spec_from_mapping(m: Mapping[str, Any] | None, model: DriveModel, *
             raise ConfigError(f"wheel '{name}' is not steerable in the drive", path=f"{path}.steering")
         if profile == "amr_drive":
             kw.setdefault("ticks_per_rev", DEFAULT_TICKS_PER_REV)
+        if profile == "cia402":
+            if "ticks_per_rev" not in kw:
+                raise ConfigError("required for profile cia402: encoder counts per motor revolution",
+                                  path=f"{path}.ticks_per_rev")
+            if "eds" in kw and base_dir is not None and not Path(kw["eds"]).is_absolute():
+                kw["eds"] = str(base_dir / kw["eds"])
         try:
             links.append(WheelLink(wheel=name, **kw))
         except (TypeError, ValueError) as exc:
             raise ConfigError(str(exc), path=path) from None
+    host = m.get("host_node_id", DEFAULT_HOST_NODE_ID if profile == "cia402" else None)
     try:
-        return ProtocolSpec(profile=profile, dbc=dbc, wheels=tuple(links))
+        spec = ProtocolSpec(profile=profile, dbc=dbc, wheels=tuple(links), host_node_id=host)
+    except ConfigError as exc:
+        if exc.path:
+            raise ConfigError(exc.reason, path=_named_path(exc.path, model)) from None
+        raise ConfigError(str(exc), path="protocol") from None
     except (TypeError, ValueError) as exc:
         raise ConfigError(str(exc), path="protocol") from None
+    if profile == "cia402":  # the EDS/DCF of every drive, now, so the error names the YAML line
+        from amrbridge.can.cia402.od import check_spec
+
+        check_spec(spec, {i: f"protocol.wheels.{name}" for i, name in enumerate(model.wheel_names)})
+    return spec
+
+
+def _named_path(path: str, model: DriveModel) -> str:
+    """``wheels[1].eds`` → ``protocol.wheels.right.eds`` (the YAML maps wheels by name)."""
+    if path.startswith("wheels[") and "]" in path:
+        i, rest = path[len("wheels["):].split("]", 1)
+        if i.isdigit() and int(i) < model.n_wheels:
+            return f"protocol.wheels.{model.wheel_names[int(i)]}{rest}"
+    return f"protocol.{path}"

@@ -2,8 +2,9 @@
 
 :class:`WheelLink` and :class:`ProtocolSpec` are what the config loader builds from the robot YAML;
 :func:`amrbridge.can.protocol.compile_protocol` turns them into a :class:`~amrbridge.can.protocol.Protocol`.
-A named profile ("amr_drive", "odrive", "vesc") fills every wheel's ``messages`` from its node id; a
-``messages`` mapping given with a named profile overrides single keys; "custom" needs the full mapping.
+A named profile ("amr_drive", "odrive", "vesc", "cia402") fills every wheel's ``messages`` from its node id; a
+``messages`` mapping given with a named profile overrides single keys; "custom" needs the full mapping. The
+"cia402" profile generates its DBC from each drive's EDS/DCF (``amrbridge/can/cia402/od.py``).
 
 ``messages`` keys (values are DBC names; see :data:`MESSAGE_KEYS` for the one-line meaning of each):
 
@@ -126,6 +127,7 @@ ANGLE_UNITS: Mapping[str, float] = MappingProxyType({"rad": 1.0, "deg": math.pi 
 RATE_UNITS: Mapping[str, float] = MappingProxyType({"rad/s": 1.0, "deg/s": math.pi / 180.0, "rev/s": TAU,
                                                     "rpm": TAU / 60.0})
 TICK_UNITS = frozenset({"ticks", "tick", "counts", "cnt"})
+CIA402_MODES = ("pv", "csv")  # profile velocity (3), cyclic synchronous velocity (9)
 ERPM_UNITS = frozenset({"ERPM", "erpm"})  # electrical rpm = motor rpm * pole_pairs
 
 
@@ -150,6 +152,8 @@ class WheelLink:
     - ``ticks_per_rev``: encoder counts per MOTOR revolution, required when the position signal is a
       tick counter (amr_drive; VESC defaults to its tachometer's 6 * pole_pairs).
     - ``messages``: DBC names per key (see the module docstring); overrides the profile's defaults.
+    - ``eds``, ``mode``, ``velocity_factor``: cia402 only: the drive's EDS/DCF (default: the shipped generic
+      drive), ``pv`` or ``csv``, drive velocity units per motor revolution per second (default ticks_per_rev).
 
     Raises ConfigError with ``path`` relative to the wheel (e.g. ``gear_ratio``).
     """
@@ -162,6 +166,9 @@ class WheelLink:
     pole_pairs: int = 7
     ticks_per_rev: int | None = None
     messages: Mapping[str, str] | None = field(default=None, hash=False)
+    eds: str | None = None
+    mode: str | None = None
+    velocity_factor: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.wheel, str) or not self.wheel:
@@ -189,6 +196,14 @@ class WheelLink:
                 if not isinstance(value, str) or not value:
                     raise _fail(f"messages.{key}", f"expected a DBC name, got {value!r}")
             object.__setattr__(self, "messages", MappingProxyType(dict(self.messages)))
+        if self.eds is not None and (not isinstance(self.eds, str) or not self.eds):
+            raise _fail("eds", f"expected an EDS/DCF file path, got {self.eds!r}")
+        if self.mode is not None and self.mode not in CIA402_MODES:
+            raise _fail("mode", f"expected one of {' | '.join(CIA402_MODES)}, got {self.mode!r}")
+        if self.velocity_factor is not None and (not _is_number(self.velocity_factor)
+                                                 or not math.isfinite(self.velocity_factor)
+                                                 or self.velocity_factor <= 0):
+            raise _fail("velocity_factor", f"expected a finite number > 0, got {self.velocity_factor!r}")
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], *, path: str) -> WheelLink:
@@ -205,6 +220,8 @@ class Profile:
     node_ids: range | None
     defaults: Callable[[int, bool], dict[str, str]] | None
     ticks_per_rev: Callable[[WheelLink], int | None] = lambda link: link.ticks_per_rev
+    #: a profile whose DBC is generated from the spec (cia402: from the drives' EDS): spec → DBC path
+    generate: Callable[[ProtocolSpec], Path] | None = None
 
 
 def _amr_drive(n: int, steering: bool) -> dict[str, str]:
@@ -249,6 +266,18 @@ def _vesc(c: int, steering: bool) -> dict[str, str]:
     }
 
 
+def _cia402(n: int, steering: bool) -> dict[str, str]:
+    from amrbridge.can.cia402.od import wheel_messages  # canopen is imported only when the profile is used
+
+    return wheel_messages(n, steering)
+
+
+def _cia402_dbc(spec: ProtocolSpec) -> Path:
+    from amrbridge.can.cia402.od import generated_dbc
+
+    return generated_dbc(spec)
+
+
 def _vesc_ticks(link: WheelLink) -> int:
     return link.ticks_per_rev if link.ticks_per_rev is not None else 6 * link.pole_pairs
 
@@ -257,6 +286,7 @@ PROFILES: Mapping[str, Profile] = MappingProxyType({
     "amr_drive": Profile("amr_drive", "amr_drive.dbc", range(1, 9), _amr_drive),
     "odrive": Profile("odrive", "odrive_cansimple.dbc", range(0, 64), _odrive),
     "vesc": Profile("vesc", "vesc.dbc", range(0, 256), _vesc, _vesc_ticks),
+    "cia402": Profile("cia402", None, range(1, 128), _cia402, generate=_cia402_dbc),
     "custom": Profile("custom", None, None, None),
 })
 
@@ -267,6 +297,8 @@ def dbc_path(spec: ProtocolSpec) -> Path:
     """The DBC file of ``spec``: ``spec.dbc`` if given, else the profile's file in the repo's ``dbc/``."""
     if spec.dbc is not None:
         return Path(spec.dbc)
+    if PROFILES[spec.profile].generate is not None:
+        return PROFILES[spec.profile].generate(spec)
     name = PROFILES[spec.profile].dbc_file
     assert name is not None
     for folder in _DBC_DIRS:
@@ -284,6 +316,7 @@ class ProtocolSpec:
     profile: str
     dbc: str | None
     wheels: tuple[WheelLink, ...]
+    host_node_id: int | None = None  # cia402: the host's own node id (its heartbeat, the drives' consumer)
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
@@ -320,6 +353,19 @@ class ProtocolSpec:
                 raise _fail(f"wheels[{i}].node_id",
                             f"node id {link.node_id} already used by wheels[{nodes[link.node_id]}]")
             nodes[link.node_id] = i
+        for i, link in enumerate(self.wheels):
+            if self.profile != "cia402":
+                for key in ("eds", "mode", "velocity_factor"):
+                    if getattr(link, key) is not None:
+                        raise _fail(f"wheels[{i}].{key}", "only for profile 'cia402'")
+        if self.host_node_id is not None:
+            if self.profile != "cia402":
+                raise _fail("host_node_id", "only for profile 'cia402'")
+            if (not isinstance(self.host_node_id, int) or isinstance(self.host_node_id, bool)
+                    or not 1 <= self.host_node_id <= 127):
+                raise _fail("host_node_id", f"expected a CANopen node id 1..127, got {self.host_node_id!r}")
+            if self.host_node_id in nodes:
+                raise _fail("host_node_id", f"node id {self.host_node_id} is wheels[{nodes[self.host_node_id]}]'s")
 
     def wheel_messages(self, index: int) -> dict[str, str]:
         """The effective mapping of wheel ``index``: profile defaults, then the wheel's own keys."""

@@ -59,6 +59,11 @@ class Bridge:
         self.model = config.drive.model
         # every frame the bridge uses is resolved now: a missing message or signal fails construction
         self.protocol: Protocol = protocol if protocol is not None else compile_protocol(config.protocol)
+        self.cia402: Any = None  # cia402 hook: the CANopen master (NMT, SDO, 402 state machine, EMCY) of CiA 402 drives
+        if config.protocol.profile == "cia402":
+            from amrbridge.can.cia402.master import Cia402Master
+
+            self.cia402 = Cia402Master(config, self.protocol)
         self.feedback = FeedbackPipeline(self.protocol, self.model, integration=config.drive.odometry.integration,
                                          max_speed=config.control.max_feedback_speed)
         self.estimator = self.feedback.estimator
@@ -130,11 +135,18 @@ class Bridge:
         loop = asyncio.get_running_loop()
         cfg = self.config
         if self.simulate:
-            from amrbridge.sim.firmware import Firmware
+            if self.cia402 is not None:  # cia402 hook: the simulator speaks CiA 402 too
+                from amrbridge.sim.cia402_drive import Cia402Firmware
 
-            self.firmware = Firmware(cfg, protocol=self.protocol)
+                self.firmware = Cia402Firmware(cfg, protocol=self.protocol)
+            else:
+                from amrbridge.sim.firmware import Firmware
+
+                self.firmware = Firmware(cfg, protocol=self.protocol)
             await self.firmware.__aenter__()
         self._open_bus()
+        if self.cia402 is not None:  # cia402 hook: start-up of every drive; Cia402Error names the node and the step
+            await self.cia402.start()
         self.feedback.restart_clocks(time.monotonic())  # timeouts count from start-up
         init_logging()
         self._session = await asyncio.to_thread(open_session, cfg.zenoh)
@@ -153,10 +165,15 @@ class Bridge:
 
     def _open_bus(self) -> None:
         assert self.protocol is not None
-        self._bus = open_bus_from_section(self.config.can, self.protocol.can_filters())
+        filters = self.protocol.can_filters()
+        if self.cia402 is not None:  # cia402 hook: + EMCY, SDO responses, statusword
+            filters += self.cia402.can_filters()
+        self._bus = open_bus_from_section(self.config.can, filters)
         self._reader = FrameReader(self._bus, self._on_frames, self._on_bus_error)
         self._reader.start()
         self._bus_ok = True
+        if self.cia402 is not None:  # cia402 hook: the master sends on this bus (host heartbeat, SYNC)
+            self.cia402.attach(self._bus)
 
     async def run(self) -> None:
         """Serve until :meth:`stop`. Re-raises if a supervised task died."""
@@ -192,6 +209,8 @@ class Bridge:
             await asyncio.sleep(min(0.05, 1.0 / self.config.control.control_rate))
             self._send_zero()
             self._enable(False)
+        if self.cia402 is not None:  # cia402 hook: after zero + disable: consumer off, host heartbeat and SYNC stop
+            await self.cia402.on_shutdown()
         self.state = State.STOPPED
         self.notifier.stopping()
         if self._zio is not None:
@@ -216,16 +235,22 @@ class Bridge:
 
     # ------------------------------------------------------------------ CAN input (on the loop)
     def _on_frames(self, batch: list[can.Message]) -> None:
-        on_frame, c = self.feedback.on_frame, self.counters
+        on_frame, c, cia = self.feedback.on_frame, self.counters, self.cia402
         now = time.monotonic()
         c.frames += len(batch)
         for msg in batch:
             if msg.is_error_frame:
                 c.error_frames += 1
+                if cia is not None and cia.on_error_frame(msg) and self._bus_ok:  # cia402 hook: bus-off → recover
+                    self._on_bus_error(LinkError("CAN controller bus-off (error frame)"))
                 continue
+            key = msg.arbitration_id | EXT_FLAG if msg.is_extended_id else msg.arbitration_id
+            if cia is not None and key in cia.keys:  # cia402 hook: EMCY, SDO, statusword, heartbeat
+                cia.on_frame(key, msg.data, msg.timestamp)
+                if key in cia.exclusive:
+                    continue
             try:
-                step = on_frame(msg.arbitration_id | EXT_FLAG if msg.is_extended_id else msg.arbitration_id,
-                                msg.data, msg.timestamp, now)
+                step = on_frame(key, msg.data, msg.timestamp, now)
             except (FrameError, ImplausibleFeedback) as exc:
                 c.bad_frames[exc.reason] += 1
                 self.last_error = str(exc)
@@ -359,6 +384,8 @@ class Bridge:
     def _on_estop_sample(self, payload: bytes, encoding: str, delete: bool) -> None:
         action = messages.EstopAction.ENGAGE if delete else messages.decode_estop(payload, encoding)
         if action is messages.EstopAction.CLEAR:
+            if self.cia402 is not None:  # cia402 hook: fault reset / re-enable only on this explicit clear
+                self.cia402.on_clear()
             if self._estop:
                 log.warning("e-stop cleared")
             self._estop = False
@@ -369,6 +396,8 @@ class Bridge:
                 else:
                     self.state = State.STARTING
             return
+        if self.cia402 is not None:  # cia402 hook: stop any recovery; the e-stop frames are quick stops
+            self.cia402.on_estop()
         if not self._estop:
             log.warning("e-stop engaged")
             self.counters.estops += 1
@@ -468,6 +497,12 @@ class Bridge:
                     self._fault(key, f"heartbeat lost: drive of wheel '{name}'")
                 else:
                     self.fault_reasons.pop(key, None)
+        if self.cia402 is not None:  # cia402 hook: drive faults, restarted drives, start-up / recovery in progress
+            faults = self.cia402.faults
+            for key in [k for k in self.fault_reasons if k.startswith("cia402:") and k not in faults]:
+                del self.fault_reasons[key]
+            for key, reason in faults.items():
+                self._fault(key, reason)
         if not self.fault_reasons and self.state is State.FAULT:
             self._set_running()
 
@@ -582,7 +617,7 @@ class Bridge:
 
     # ------------------------------------------------------------------ observability
     def status_dict(self) -> dict[str, Any]:
-        return {
+        status = {
             "state": self.state.value,
             "robot": self.config.robot.name,
             "drive": self.model.name,
@@ -597,6 +632,9 @@ class Bridge:
                                 for c, f in self.flags.items()},
                        "command_path": list(self._last_notes)},
         }
+        if self.cia402 is not None:  # cia402 hook
+            status["cia402"] = self.cia402.status()
+        return status
 
     def wheels_dict(self) -> list[dict[str, Any]]:
         now = time.monotonic()
