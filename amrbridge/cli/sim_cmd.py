@@ -42,6 +42,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--latency", type=finite_float, metavar="S", help="fault: feedback frames S seconds late")
     p.add_argument("--heartbeat-loss", action="store_true", default=None, help="fault: no drive heartbeats")
     p.add_argument("--seed", type=_int, help="random seed of the fault injection")
+    # cia402 hook: fault injection of the CiA 402 drive simulator (amrbridge/sim/cia402_drive.py)
+    p.add_argument("--fault-node", type=_int, metavar="N", help="cia402: drive N faults (EMCY, statusword fault)")
+    p.add_argument("--emcy", type=_int, metavar="CODE", help="cia402: the fault's error code (default 0x2310)")
+    p.add_argument("--fault-after", type=positive_float, metavar="S",
+                   help="cia402: the fault comes S seconds after the drive is first enabled (default 1)")
     p.add_argument("--watchdog", type=positive_float, metavar="S",
                    help="setpoint timeout [s] (default: amr_drive 5 setpoint cycles, others 0.1 s)")
     p.add_argument("--duration", type=positive_float, metavar="S", help="stop after S seconds")
@@ -72,6 +77,19 @@ def main(args: argparse.Namespace) -> int:
         if getattr(args, key) is not None:
             overrides[key] = getattr(args, key)
     sim = dataclasses.replace(cfg.sim, **overrides)
+    cia402 = {"fault_node": args.fault_node, "fault_code": args.emcy, "fault_after": args.fault_after}
+    for key, value in cia402.items():
+        flag = {"fault_node": "--fault-node", "fault_code": "--emcy", "fault_after": "--fault-after"}[key]
+        if value is not None and cfg.protocol.profile != "cia402":
+            raise UsageError(f"{flag}: only for profile cia402 (this robot uses {cfg.protocol.profile})")
+        if value is not None and key != "fault_node" and args.fault_node is None:
+            raise UsageError(f"{flag}: needs --fault-node")
+    nodes = [link.node_id for link in cfg.protocol.wheels]
+    if args.fault_node is not None and args.fault_node not in nodes:
+        raise UsageError(f"--fault-node: no drive {args.fault_node} (nodes: {', '.join(map(str, nodes))})")
+    if args.emcy is not None and not 0 < args.emcy <= 0xFFFF:
+        raise UsageError(f"--emcy: an error code is 0x0001..0xFFFF, got {args.emcy:#x}")
+    args.cia402 = {k: v for k, v in cia402.items() if v is not None}
     return asyncio.run(_serve(cfg, sim, args))
 
 
@@ -83,7 +101,12 @@ async def _serve(cfg: Config, sim: SimSection, args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):  # not the main thread
             loop.add_signal_handler(sig, stop.set)
-    fw = Firmware(cfg, channel=args.channel, sim=sim, watchdog=args.watchdog)
+    if cfg.protocol.profile == "cia402":  # cia402 hook: the CiA 402 drive simulator
+        from amrbridge.sim.cia402_drive import Cia402Firmware
+
+        fw = Cia402Firmware(cfg, channel=args.channel, sim=sim, watchdog=args.watchdog, **args.cia402)
+    else:
+        fw = Firmware(cfg, channel=args.channel, sim=sim, watchdog=args.watchdog)
     try:
         async with fw:
             channel = args.channel or cfg.can.channel
