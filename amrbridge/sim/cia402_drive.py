@@ -490,9 +490,10 @@ class Cia402Firmware:
             self._reader = FrameReader(self._bus, self._on_frames, self._on_link_error)
             self._reader.start()
             self._last_step = time.monotonic()
+            self._step(self._last_step)  # the actual values are there from power-up
             for d in self.drives:
+                d.set_state(State.SWITCH_ON_DISABLED)  # transitions 0, 1: powered up, self-test passed
                 d.boot()
-                d.update_statusword()
             self._task = loop.create_task(self._clock(), name="sim-cia402")
         except BaseException:
             await self.stop()

@@ -72,7 +72,8 @@ from amrbridge.can.cia402.units import acceleration_units, wheel_ramps
 from amrbridge.can.protocol import EXT_FLAG, Protocol
 from amrbridge.errors import LinkError
 
-__all__ = ["BOOT_TIMEOUT", "HALT_TIMEOUT", "SDO_TIMEOUT", "STATE_TIMEOUT", "STATUS_TIMEOUT", "Cia402Error", "Cia402Master", "Phase"]
+__all__ = ["BOOT_TIMEOUT", "HALT_TIMEOUT", "SDO_TIMEOUT", "STATE_TIMEOUT", "STATUS_TIMEOUT", "Cia402Error",
+           "Cia402Master", "Phase"]
 
 log = logging.getLogger(__name__)
 
