@@ -252,3 +252,16 @@ async def test_counters_start_near_the_wrap_and_cross_it():
         await write(node, 0x60FF, round(2.0 * COUNTS_PER_WHEEL_RAD))
         await enable(node, fw)
         await wait_for(lambda: fw.drive(1).value(0x6064) < 0, 10, "position actual wrapping to negative")
+
+
+def test_sim_cli_fault_flags_are_checked(capsys):
+    from amrbridge.cli import main as cli_main
+
+    cases = [(["--emcy", "0x2310"], "--emcy: needs --fault-node"),
+             (["--fault-node", "9"], "--fault-node: no drive 9 (nodes: 1, 2)"),
+             (["--fault-node", "1", "--emcy", "0x10000"], "--emcy: an error code is 0x0001..0xFFFF")]
+    for extra, message in cases:
+        assert cli_main(["sim", "-c", str(DIFF), "--duration", "0.1", *extra]) == 2
+        assert message in capsys.readouterr().err
+    assert cli_main(["sim", "-c", str(ROOT / "config" / "differential.yaml"), "--fault-node", "1"]) == 2
+    assert "--fault-node: only for profile cia402" in capsys.readouterr().err

@@ -223,8 +223,9 @@ class ScriptedDrive:
 
     def __init__(self, channel: str, node: int, *, boot: bool = True, abort: dict | None = None,
                  silent: tuple = (), mode_shown: int | None = None, status: bool = True,
-                 statusword: int = 0x0250, stuck: tuple = (), error_code: int = 0) -> None:
+                 statusword: int = 0x0250, stuck: tuple = (), error_code: int = 0, boot_emcy: bytes = b"") -> None:
         self.node, self.boot, self.abort, self.silent = node, boot, abort or {}, silent
+        self.boot_emcy = boot_emcy
         self.mode_shown, self.status, self.statusword, self.stuck = mode_shown, status, statusword, stuck
         self.values = {(0x603F, 0): (error_code, 2)}
         self.controlwords: list[int] = []
@@ -239,6 +240,8 @@ class ScriptedDrive:
         if m.arbitration_id == 0 and d[1] in (0, n):
             if d[0] == 0x82 and self.boot:
                 self.send(0x700 + n, b"\x00")
+                if self.boot_emcy:
+                    self.send(0x80 + n, self.boot_emcy)
             elif d[0] == 0x01 and self.status:
                 self.send(0x280 + n, self.statusword.to_bytes(2, "little"))
         elif m.arbitration_id == 0x600 + n:
@@ -329,6 +332,23 @@ async def test_a_drive_in_fault_at_start_up_is_reported_not_reset(fast):
     assert status["drives"][1]["error_code"] == "0x5530"
     assert not any(cw & 0x80 for cw in drives[1].controlwords)  # no fault reset without an explicit clear
     assert drives[0].controlwords[-3:] == [0x06, 0x07, 0x0F]
+
+
+async def test_an_emcy_during_start_up_is_a_fault_and_the_drive_is_not_enabled(fast):
+    cfg = test_config(DIFF)
+    emcy = bytes([0x00, 0x43, 0x09, 0, 0, 0, 0, 0])  # 0x4300 drive temperature, register generic + temperature
+    drives = [ScriptedDrive(cfg.can.channel, 1, boot_emcy=emcy), ScriptedDrive(cfg.can.channel, 2)]
+    try:
+        async with master_on(cfg) as master:
+            await master.start()
+            faults = master.faults
+    finally:
+        for d in drives:
+            d.close()
+    assert faults == {"cia402:left": "CiA 402 node 1 (wheel 'left'): EMCY 0x4300 (Temperature), "
+                                     "error register 0x09"}
+    assert drives[0].controlwords == []  # configured, but not enabled until a clear
+    assert drives[1].controlwords[-3:] == [0x06, 0x07, 0x0F]
 
 
 async def test_the_bridge_refuses_to_start_without_drives_and_says_which(fast):

@@ -298,6 +298,9 @@ class Cia402Master:
             self._fault(d, f"in fault at start-up (statusword 0x{d.statusword:04X}); a clear resets it")
             await self._read_error_code(d)
             return
+        if d.phase is not Phase.CONFIGURING:  # an EMCY came during start-up: a fault until the clear
+            return
+        d.phase = Phase.ENABLING
         await self._enable(d)
 
     def _nmt(self, d: _Drive, command: int, step: str) -> None:
@@ -360,9 +363,8 @@ class Cia402Master:
 
     # ------------------------------------------------------------------ the 402 state machine
     async def _enable(self, d: _Drive) -> None:
-        """Target velocity 0, then 0x06 → 0x07 → 0x0F (from quick stop active: 0x00 first). Raises Cia402Error
-        on a timeout; returns quietly if the drive faults meanwhile (the fault is reported)."""
-        d.phase = Phase.ENABLING
+        """Target velocity 0, then 0x06 → 0x07 → 0x0F (from quick stop active: 0x00 first), in phase ENABLING.
+        Raises Cia402Error on a timeout; returns quietly if the drive faults or restarts meanwhile (reported)."""
         try:
             self._send(self.protocol.encode_setpoint(d.index, 0.0))  # the drive follows it once enabled
         except can.CanError as exc:
@@ -388,8 +390,9 @@ class Cia402Master:
             self._controlword(d, cw)
         except can.CanError as exc:
             raise d.error(step, f"send failed: {exc}") from None
-        done = await self._until(d, lambda: d.state is expected or d.phase is Phase.FAULT, STATE_TIMEOUT)
-        if d.phase is Phase.FAULT:
+        done = await self._until(d, lambda: d.state is expected or d.phase in (Phase.FAULT, Phase.LOST),
+                                 STATE_TIMEOUT)
+        if d.phase in (Phase.FAULT, Phase.LOST):
             return False
         if not done:
             sw = d.statusword
@@ -514,9 +517,11 @@ class Cia402Master:
                     continue
                 if d.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
                     await self._fault_reset(d)
+                d.phase = Phase.ENABLING
                 await self._enable(d)
             except Cia402Error as exc:
-                d.phase, d.reason = Phase.FAULT, f"{exc.step}: {exc.detail}"
+                if d.phase is not Phase.LOST:  # a drive that restarted meanwhile needs a start-up, not a reset
+                    d.phase, d.reason = Phase.FAULT, f"{exc.step}: {exc.detail}"
                 log.error("%s", exc)
 
     async def _fault_reset(self, d: _Drive) -> None:
