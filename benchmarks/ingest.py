@@ -502,11 +502,12 @@ def core(names: list[str], args, rep: Reporter) -> None:
         frames = common.flatten(FeedbackSource(cfg, rate=1000.0).sets(args.core_sets))
         batches = common.batches(frames, args.batch)
         bridge = Bridge(cfg)
-        fused = bridge._fused
+        pipeline = bridge.feedback  # the fused handlers live in the feedback pipeline since its split
+        fused = pipeline._fused
         runs: dict[str, list[float]] = {"fused": [], "generic": []}
         for _ in range(args.runs):
             for variant in runs:
-                bridge._fused = fused if variant == "fused" else {}
+                pipeline._fused = fused if variant == "fused" else {}
                 bridge._checker.reset()
                 bridge.estimator.rebaseline()
                 gc.collect()
