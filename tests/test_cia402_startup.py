@@ -358,3 +358,10 @@ async def test_the_bridge_refuses_to_start_without_drives_and_says_which(fast):
         async with bridge:
             pass
     assert bridge.state.value == "stopped"
+
+
+def test_a_spec_built_without_a_host_node_id_uses_the_default():
+    cfg = test_config(DIFF)
+    bare = dataclasses.replace(cfg, protocol=dataclasses.replace(cfg.protocol, host_node_id=None))
+    master = Cia402Master(bare, compile_protocol(bare.protocol))
+    assert master.host_node_id == 127 and 0x77F not in master.keys  # the host's own heartbeat is not received

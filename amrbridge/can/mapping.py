@@ -31,8 +31,6 @@ PROFILES = ("amr_drive", "odrive", "vesc", "cia402", "custom")
 _KEYS = {"profile", "dbc", "wheels", "host_node_id"}
 _LINK_KEYS = {"node_id": int, "gear_ratio": float, "invert": bool, "steering": bool, "ticks_per_rev": int,
               "pole_pairs": int, "messages": dict, "eds": str, "mode": str, "velocity_factor": float}
-#: cia402: the host's node id when the config gives none
-DEFAULT_HOST_NODE_ID = 127
 #: Encoder resolution assumed when the mapping gives none (ticks per motor revolution; × gear ratio per wheel rev).
 DEFAULT_TICKS_PER_REV = 4096
 
@@ -122,7 +120,11 @@ def protocol_spec_from_mapping(m: Mapping[str, Any] | None, model: DriveModel, *
             links.append(WheelLink(wheel=name, **kw))
         except (TypeError, ValueError) as exc:
             raise ConfigError(str(exc), path=path) from None
-    host = m.get("host_node_id", DEFAULT_HOST_NODE_ID if profile == "cia402" else None)
+    host = m.get("host_node_id")
+    if host is None and profile == "cia402":
+        from amrbridge.can.cia402.od import DEFAULT_HOST_NODE_ID  # no canopen import: od.py loads it lazily
+
+        host = DEFAULT_HOST_NODE_ID
     try:
         spec = ProtocolSpec(profile=profile, dbc=dbc, wheels=tuple(links), host_node_id=host)
     except ConfigError as exc:

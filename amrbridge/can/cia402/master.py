@@ -55,6 +55,7 @@ from amrbridge.can.bus import send
 from amrbridge.can.cia402.bus_errors import BusStateCounter
 from amrbridge.can.cia402.od import (
     CONTROL,
+    DEFAULT_HOST_NODE_ID,
     FEEDBACK,
     FEEDBACK_EVENT_MS,
     LAYOUT,
@@ -172,7 +173,7 @@ class Cia402Master:
     def __init__(self, config: Any, protocol: Protocol) -> None:
         spec, ctl = config.protocol, config.control
         self.protocol = protocol
-        self.host_node_id: int = spec.host_node_id
+        self.host_node_id: int = DEFAULT_HOST_NODE_ID if spec.host_node_id is None else spec.host_node_id
         self.heartbeat_ms = max(1, min(0xFFFF, round(1000.0 / ctl.heartbeat_rate)))
         self.consumer_ms = max(1, min(0xFFFF, round(1000.0 * ctl.heartbeat_timeout)))
         modes = {mode_of(link) for link in spec.wheels}

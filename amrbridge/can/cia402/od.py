@@ -37,6 +37,7 @@ from amrbridge.errors import ConfigError
 __all__ = [
     "CONTROL",
     "DEFAULT_EDS",
+    "DEFAULT_HOST_NODE_ID",
     "FEEDBACK",
     "FEEDBACK_EVENT_MS",
     "LAYOUT",
@@ -61,6 +62,8 @@ __all__ = [
 DEFAULT_EDS = Path(__file__).resolve().parents[2] / "data" / "cia402_velocity.eds"
 #: mode name → modes of operation (0x6060): profile velocity, cyclic synchronous velocity
 MODES: Mapping[str, int] = {"pv": 3, "csv": 9}
+#: the host's own node id when the config gives none (its heartbeat 0x77F, which the drives watch)
+DEFAULT_HOST_NODE_ID = 127
 #: event timer of TPDO1 in pv mode [ms] (csv: TPDO1 goes out on every SYNC)
 FEEDBACK_EVENT_MS = 10
 #: event timer of TPDO2, the statusword [ms]; a drive also sends it when the statusword changes
