@@ -10,6 +10,7 @@ the clock)::
     on_link_down(detail) / on_link_up()     → fault bus / recovered; odometry re-baselined
     tick(now)                               → frames of this control tick (enable, setpoints, e-stop)
     heartbeat()                             → the host heartbeat frames
+    on_drive_faults(faults, report)         → cia402: the CANopen master's drive faults become faults here
     zero_frames() / disable_frames()        → what goes out on shutdown; shutdown() → state stopped
     status() / wheels(now)                  → the …/status and …/wheels documents
 
@@ -28,6 +29,7 @@ from __future__ import annotations
 import logging
 import math
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -110,6 +112,7 @@ class BridgeCore:
         self._tracking = TrackingCheck(model.wheel_names, sc.tracking.tolerance, sc.tracking.window,
                                        sc.tracking.acceleration)
         self._tracked_poses = 0  # counters.poses when the tracking check last ran
+        self.cia402: dict[str, Any] | None = None  # the CANopen master's report (…/status "cia402"), profile cia402
 
     # ------------------------------------------------------------------ the state (one place)
     def _update_state(self, reason: Reason) -> None:
@@ -360,6 +363,19 @@ class BridgeCore:
         except FrameError:  # a custom DBC without those names: amr_drive's numbers
             return self.protocol.encode_heartbeat(2 if running else 1, counter)
 
+    # ------------------------------------------------------------------ CiA 402 drives (service/cia402_link.py)
+    def on_drive_faults(self, faults: Mapping[str, str], report: dict[str, Any]) -> None:
+        """What the CANopen master says keeps each CiA 402 drive (by wheel) from driving — a fault, an EMCY, a
+        restart, start-up or recovery in progress — and its report for ``…/status``. Each is a fault of the
+        bridge until the master reports the drive enabled again (after an explicit clear)."""
+        for key in [k for k in self.faults if k.kind is Fault.CIA402 and k.name not in faults]:
+            del self.faults[key]
+        for wheel, detail in faults.items():
+            if self.faults.get(FaultKey(Fault.CIA402, wheel)) != detail:
+                self._raise(FaultKey(Fault.CIA402, wheel), detail)
+        self.cia402 = report
+        self._update_state(Reason.FAULT if self.faults else Reason.RECOVERED)
+
     # ------------------------------------------------------------------ observability
     @property
     def commanded(self) -> tuple[float, ...]:
@@ -373,7 +389,7 @@ class BridgeCore:
 
     def status(self) -> dict[str, Any]:
         kinds = {k.kind for k in self.faults}
-        return {
+        status = {
             "state": self.state.value,
             "state_reason": None if self.reason is None else self.reason.value,
             "robot": self.config.robot.name,
@@ -390,6 +406,9 @@ class BridgeCore:
                                 for c, f in self.flags.items()},
                        "command_path": list(self.path.notes)},
         }
+        if self.cia402 is not None:
+            status["cia402"] = self.cia402
+        return status
 
     def wheels(self, now: float) -> list[dict[str, Any]]:
         out = []

@@ -47,12 +47,13 @@ class Fault(Enum):
     HEARTBEAT = "heartbeat"  # no drive heartbeat for control.heartbeat_timeout
     BUS = "bus"  # the CAN bus failed; the link is being reopened
     SLIP = "slip"  # a slip check with action stop, latched (safety.*.hold)
+    CIA402 = "cia402"  # a CiA 402 drive (by wheel; the detail names its node): fault, EMCY, restarted, not enabled
 
 
 @dataclass(frozen=True)
 class FaultKey:
     kind: Fault
-    name: str | None = None  # the wheel (feedback, heartbeat) or the check (slip); None for the bus
+    name: str | None = None  # the wheel (feedback, heartbeat, cia402) or the check (slip); None for the bus
 
     def __str__(self) -> str:
         return self.kind.value if self.name is None else f"{self.kind.value}:{self.name}"
