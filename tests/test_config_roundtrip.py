@@ -34,11 +34,19 @@ GENERIC = {"type": "generic", "wheels": [
 #: which generic wheel a wheel key is written to
 WHEEL_OF = {"name": 1, "type": 1, "gamma": 1, "beta": 1, "offset": 3, "measured": 3, "skid": 3}
 
+#: keys only the cia402 profile takes: written into a cia402 robot (its EDS is checked at load: the shipped one)
+CIA402 = {"protocol.host_node_id", "protocol.wheels.left.eds", "protocol.wheels.left.mode",
+          "protocol.wheels.left.velocity_factor"}
+SHIPPED_EDS = str(ROOT / "amrbridge" / "data" / "cia402_velocity.eds")
+
 NAMES = st.from_regex(r"[A-Za-z][A-Za-z0-9_\-]{0,11}", fullmatch=True)
 PORTS = st.integers(1024, 65535)
 
 
-def base(section: str) -> dict:
+def base(section: str, path: str = "") -> dict:
+    if path in CIA402:
+        return {"drive": dict(DIFFERENTIAL), "protocol": {"profile": "cia402", "wheels": {
+            "left": {"node_id": 1, "ticks_per_rev": 4096}, "right": {"node_id": 2, "ticks_per_rev": 4096}}}}
     if section.startswith("drive ("):
         kind = section[len("drive ("):-1]
         if kind == "generic":
@@ -81,6 +89,10 @@ def value_strategy(path: str, row: schema.Row) -> st.SearchStrategy | None:
         "protocol.wheels.left.node_id": st.integers(3, 8),
         "protocol.wheels.left.steering": st.just(False),
         "protocol.wheels.left.messages": st.sampled_from([{}, {"feedback": "ENC_FB_1"}, {"counter": "RC"}]),
+        "protocol.wheels.left.eds": st.sampled_from([None, SHIPPED_EDS]),
+        "protocol.wheels.left.mode": st.sampled_from([None, "pv", "csv"]),
+        "protocol.wheels.left.velocity_factor": st.one_of(st.none(), st.floats(0.01, 1e4)),
+        "protocol.host_node_id": st.one_of(st.none(), st.integers(3, 127)),  # 1, 2: the wheels'
         "can.interface": st.sampled_from(["virtual", "socketcan", "pcan", "slcan"]),
         "can.options": st.sampled_from([{}, {"rx_queue_size": 8}, {"preserve_timestamps": True}]),
         "zenoh.mode": st.sampled_from(["peer", "router"]),
@@ -189,7 +201,7 @@ def test_every_documented_section_and_key_has_a_round_trip_case():
 @given(data=st.data())
 def test_every_documented_key_round_trips(section, row, path, data):
     written = data.draw(value_strategy(path, row), label=path)
-    doc = base(section)
+    doc = base(section, path)
     if path.startswith("zenoh.mode"):
         doc["zenoh"] = {"connect": ["tcp/127.0.0.1:7448"]}
     assign(doc, path, written)
@@ -198,6 +210,8 @@ def test_every_documented_key_round_trips(section, row, path, data):
     got, want = lookup(effective, path), expected(written)
     if path == "zenoh.key_prefix" and written is None:
         want = f"amr/{cfg.robot.name}"
+    if path == "protocol.host_node_id" and written is None:
+        want = 127  # cia402's default, filled in
     if path == "protocol.wheels.left.ticks_per_rev" and written is None:
         want = 4096  # amr_drive's default, filled in
     if isinstance(want, float):
