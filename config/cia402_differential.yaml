@@ -16,9 +16,8 @@ protocol:
     left:  {node_id: 1, ticks_per_rev: 4096, gear_ratio: 10.0, mode: pv}
     right: {node_id: 2, ticks_per_rev: 4096, gear_ratio: 10.0, mode: pv, invert: true}
 control: {control_rate: 50, heartbeat_rate: 10, heartbeat_timeout: 0.5}  # 0x1017 100 ms, 0x1016 500 ms
-# limits are also the drives' 0x6083 / 0x6084 / 0x6085;
-# wheel: (1.0 + 2.0·0.25) / 0.1 = 15 rad/s, (1.2 + 3.0·0.25) / 0.1 = 19.5 rad/s² (the simulator's 20)
-limits:
-  linear:  {x: {max_velocity: 1.0, max_acceleration: 1.0, max_deceleration: 1.2}}
-  angular: {z: {max_velocity: 2.0, max_acceleration: 3.0}}
-  max_wheel_speed: 15.0
+limits:                                           # also the drives' 0x6083 / 0x6084 / 0x6085
+  linear:  {x: {max_velocity: 1.0, max_acceleration: 1.5, max_deceleration: 3.0}}
+  angular: {z: {max_velocity: 2.0, max_acceleration: 4.0}}
+  max_wheel_speed: 15.0                           # rad/s: (1.0 + 2.0·0.25) / 0.1
+sim: {max_acceleration: 40.0}                     # rad/s², the wheel's worst: (3.0 + 4.0·0.25) / 0.1

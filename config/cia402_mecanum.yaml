@@ -12,8 +12,8 @@ protocol:
     rear_right:  {node_id: 3, ticks_per_rev: 10000, velocity_factor: 60, gear_ratio: 10.0, mode: csv, invert: true}
     front_right: {node_id: 4, ticks_per_rev: 10000, velocity_factor: 60, gear_ratio: 10.0, mode: csv, invert: true}
 control: {control_rate: 100}
-# limits are also the drives' ramps; wheel: (vx + vy + (l_x + l_y)·ω) / r = (1.0 + 0.5 + 0.5·1.5) / 0.076 ≈ 29.6 rad/s
-limits:
-  linear:  {x: {max_velocity: 1.0, max_acceleration: 0.4}, y: {max_velocity: 0.5, max_acceleration: 0.4}}
-  angular: {z: {max_velocity: 1.5, max_acceleration: 1.0}}
-  max_wheel_speed: 30.0
+limits:                                           # also the drives' ramps
+  linear:  {x: {max_velocity: 1.0, max_acceleration: 1.0}, y: {max_velocity: 0.5, max_acceleration: 1.0}}
+  angular: {z: {max_velocity: 1.5, max_acceleration: 3.0}}
+  max_wheel_speed: 30.0                           # rad/s: (1.0 + 0.5 + (0.25 + 0.25)·1.5) / 0.076 ≈ 29.6
+sim: {max_acceleration: 50.0}                     # rad/s², the wheel's worst: (√2 + 3.0·0.354) / (0.076·cos 45°) ≈ 46

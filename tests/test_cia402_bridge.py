@@ -72,7 +72,13 @@ def drive_state(bridge, node: int) -> str:
 # ------------------------------------------------------------------------------------------------ running
 async def test_status_names_every_drive_and_commands_drive_the_wheels():
     async with running() as (bridge, client, spy):
-        status = await asyncio.to_thread(client.get, "status")
+        # a query gets the snapshot the loop last published (each status period, 0.5 s, and on state changes):
+        # the drives' first heartbeats after NMT start may come after the snapshot of the change to running
+        for _ in range(50):  # 5 s
+            status = await asyncio.to_thread(client.get, "status")
+            if all(d["nmt"] == "OPERATIONAL" for d in status["cia402"]["drives"]):
+                break
+            await asyncio.sleep(0.1)
         await drive(client, (0.3, 0.0, 0.0), 1.0)
         await wait_for(lambda: bridge.estimator.pose.x > 0.1, 10, "motion")
     drives = status["cia402"]["drives"]

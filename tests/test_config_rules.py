@@ -164,7 +164,8 @@ def test_options_the_interface_accepts_pass(can, options):
 
 # ---------------------------------------------------------------------------------------------- protocol
 @pytest.mark.parametrize("protocol, path, words", [
-    ("{profile: canopen}", "protocol.profile", "expected one of amr_drive | odrive | vesc | cia402 | custom, got 'canopen'"),
+    ("{profile: canopen}", "protocol.profile",
+     "expected one of amr_drive | odrive | vesc | cia402 | custom, got 'canopen'"),
     ("{wheels: {left: {node_id: 9}, right: {node_id: 2}}}", "protocol.wheels.left.node_id",
      "node id 9 not in profile 'amr_drive' (1..8)"),
     ("{wheels: {left: {}, right: {node_id: 2}}}", "protocol.wheels.left.node_id", "required for profile amr_drive"),

@@ -26,6 +26,7 @@ import re
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 from amrbridge import resources
 from amrbridge.can.profiles import PROFILES as _PROFILES
@@ -95,7 +96,7 @@ def protocol_spec(section: ProtocolSection, model: DriveModel, base_dir: Path | 
             raise Invalid(f"required for profile {section.profile}", path=f"wheels.{name}.node_id")
         if link.steering and name not in steerable:
             raise Invalid(f"wheel '{name}' is not steerable in the drive", path=f"wheels.{name}.steering")
-        changes: dict[str, object] = {}
+        changes: dict[str, Any] = {}
         if link.steering is None:
             changes["steering"] = name in steerable
         if section.profile == "amr_drive" and link.ticks_per_rev is None:

@@ -20,6 +20,7 @@ from amrbridge.errors import ConfigError
 
 if TYPE_CHECKING:
     from amrbridge.config import Config
+    from amrbridge.sim.cia402_drive import Cia402Firmware
     from amrbridge.sim.firmware import Firmware
 
 
@@ -110,9 +111,9 @@ async def _serve(cfg: Config, args: argparse.Namespace) -> int:
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):  # not the main thread
             loop.add_signal_handler(sig, stop.set)
     if cfg.protocol.profile == "cia402":  # the CiA 402 drive simulator (CANopen slaves)
-        from amrbridge.sim.cia402_drive import Cia402Firmware
+        from amrbridge.sim.cia402_drive import Cia402Firmware as Cia402Sim
 
-        fw: Firmware | Cia402Firmware = Cia402Firmware(cfg, **args.cia402)
+        fw: Firmware | Cia402Firmware = Cia402Sim(cfg, **args.cia402)
     else:
         fw = Firmware(cfg)
     try:
@@ -147,7 +148,7 @@ async def _serve(cfg: Config, args: argparse.Namespace) -> int:
     return 0
 
 
-def _status(fw: Firmware) -> None:
+def _status(fw: Firmware | Cia402Firmware) -> None:
     pose, s = fw.truth_pose, fw.stats()
     bad = sum(s.bad_frames.values())
     print(f"sim: t={fw.plant.time:7.2f} s  truth x={pose.x:+.3f} y={pose.y:+.3f} θ={pose.theta:+.3f}  "

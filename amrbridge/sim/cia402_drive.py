@@ -108,7 +108,7 @@ class _SimNetwork(canopen.Network):
         self._owner = owner
 
     def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
-        self._owner._send(can_id, bytes(data))
+        self._owner.send_frame(can_id, bytes(data))
 
     def send_periodic(self, can_id: int, data: bytes, period: float, remote: bool = False) -> Any:
         if 0x701 <= can_id <= 0x77F:
@@ -121,7 +121,8 @@ class _SimDrive:
 
     def __init__(self, fw: Cia402Firmware, index: int, link: Any) -> None:
         self.fw, self.index, self.wheel = fw, index, link.wheel
-        self.node = canopen.LocalNode(link.node_id, load_od(eds_of(link), link.node_id))
+        # Any: canopen's own hints make every PDO map optional
+        self.node: Any = canopen.LocalNode(link.node_id, load_od(eds_of(link), link.node_id))
         self.od = self.node.object_dictionary
         self.names = message_names(link.node_id)
         self.state = State.NOT_READY_TO_SWITCH_ON
@@ -255,7 +256,7 @@ class _SimDrive:
             self.node.emcy.send(code, register)
 
     # ------------------------------------------------------------------ NMT
-    def on_nmt(self, can_id: int, data: bytes, timestamp: float) -> None:
+    def on_nmt(self, can_id: int, data: bytes | bytearray, timestamp: float) -> None:
         """After canopen's NmtSlave took the command: what the state change means for this drive."""
         command, target = data[0], data[1]
         if target not in (0, self.node_id):
@@ -356,7 +357,7 @@ class _SimDrive:
             self.watching = 0x700 + node
             self.fw.network.subscribe(self.watching, self.on_host_heartbeat)
 
-    def on_host_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
+    def on_host_heartbeat(self, can_id: int, data: bytes | bytearray, timestamp: float) -> None:
         self.host_seen = time.monotonic()
 
     # ------------------------------------------------------------------ the drive's clock
@@ -386,7 +387,7 @@ class _SimDrive:
         period = self.value(0x1017) / 1000.0
         if period > 0 and now >= self.next_heartbeat:
             self.next_heartbeat = max(self.next_heartbeat + period, now)
-            if not fw.link_faults.heartbeat_loss and fw._send(0x700 + self.node_id, bytes([self.nmt])):
+            if not fw.link_faults.heartbeat_loss and fw.send_frame(0x700 + self.node_id, bytes([self.nmt])):
                 fw.heartbeats_sent += 1
 
     def host_lost(self) -> None:
@@ -440,7 +441,8 @@ class Cia402Firmware:
                              estop_release=EstopRelease.ENABLE, start_enabled=False)
         angles = None
         if sim.counter_start is not None:
-            angles = [w.counter.to_rad(sim.counter_start) for w in self.protocol.wheels]
+            angles = [w.counter.to_rad(sim.counter_start) if w.counter is not None else 0.0
+                      for w in self.protocol.wheels]
         self.plant = Plant(model, params, Faults(index(sim.slip_wheel), sim.slip_scale, index(sim.lock_wheel),
                                                  index(sim.stuck_encoder)), initial_angles=angles)
         self.link_faults = LinkFaults(sim.drop_rate, sim.latency, sim.heartbeat_loss)
@@ -563,8 +565,9 @@ class Cia402Firmware:
         except FrameError:
             self.encode_errors += 1
             return None
-        return self.protocol.database.decode_message(frame.arbitration_id, frame.data, decode_choices=False,
-                                                     scaling=False)
+        raw = self.protocol.database.decode_message(frame.arbitration_id, bytes(frame.data), decode_choices=False,
+                                                    scaling=False)
+        return raw if isinstance(raw, dict) else None  # type: ignore[return-value]  # ints: scaling=False
 
     def target_rad_s(self, d: _SimDrive, raw: int) -> float:
         """A target velocity (0x60FF, drive units) as the wheel speed [rad/s], by the protocol's setpoint decoder."""
@@ -572,6 +575,7 @@ class Cia402Firmware:
         data = message.encode({TARGET_VELOCITY.signal: raw}, scaling=False)
         _, speed, _ = self.protocol.decode_setpoint(can.Message(arbitration_id=message.frame_id, data=data,
                                                                 is_extended_id=False))
+        assert speed is not None  # RPDO1 always carries the target velocity
         return float(speed)
 
     # ------------------------------------------------------------------ bus in
@@ -596,7 +600,7 @@ class Cia402Firmware:
         if self._task is not None:
             self._task.cancel()
 
-    def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
+    def _on_sync(self, can_id: int, data: bytes | bytearray, timestamp: float) -> None:
         now = time.monotonic()
         self._step(now)
         for d in self.drives:
@@ -674,11 +678,12 @@ class Cia402Firmware:
                 self.dropped += 1
                 return
             if faults.latency > 0 and self._loop is not None:
-                self._loop.call_later(faults.latency, self._send, pdo_map.cob_id, data)
+                self._loop.call_later(faults.latency, self.send_frame, pdo_map.cob_id, data)
                 return
-        self._send(pdo_map.cob_id, data)
+        self.send_frame(pdo_map.cob_id, data)
 
-    def _send(self, can_id: int, data: bytes) -> bool:
+    def send_frame(self, can_id: int, data: bytes) -> bool:
+        """One frame of a simulated drive on the bus (counted); False if it could not be sent."""
         if self._bus is None:
             return False
         try:

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
 import math
 import struct
@@ -122,7 +123,7 @@ class _BridgeNetwork(canopen.Network):
     """canopen's Network on a bus the bridge owns: no Notifier (frames come in by :meth:`notify`), and every frame
     goes out with amrbridge's bounded send, so a full transmit queue raises instead of blocking a thread."""
 
-    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+    def send_message(self, can_id: int, data: bytes | bytearray, remote: bool = False) -> None:
         bus = self.bus
         if bus is None:
             raise can.CanError("CANopen network has no bus")
@@ -197,9 +198,9 @@ class Cia402Master:
                     values[index] = acceleration_units(bound, link.gear_ratio, vf)
             d = _Drive(i, link.wheel, node, mode_of(link), values)
             self._prepare_pdos(d)
-            node.nmt.add_heartbeat_callback(lambda state, d=d: self._on_heartbeat(d, state))
-            node.emcy.add_callback(lambda entry, d=d: self._on_emcy(d, entry))
-            node.tpdo[STATUS.number].add_callback(lambda pdo, d=d: self._on_statusword(d, pdo[0].raw))
+            node.nmt.add_heartbeat_callback(functools.partial(self._on_heartbeat, d))
+            node.emcy.add_callback(functools.partial(self._on_emcy, d))
+            node.tpdo[STATUS.number].add_callback(functools.partial(self._on_statusword_pdo, d))
             self.drives.append(d)
         self.keys: frozenset[int] = frozenset(k for d in self.drives for k in (
             0x80 + d.node_id, 0x580 + d.node_id, STATUS.cob_id(d.node_id), 0x700 + d.node_id))
@@ -220,12 +221,12 @@ class Cia402Master:
         drives, the SYNC producer (python-can cyclic tasks, which die with the bus they run on)."""
         self.network.bus = bus
         self.bus_state.recovered()
-        self._heartbeat_task = self.network.send_periodic(0x700 + self.host_node_id, [NMT_OPERATIONAL],
+        self._heartbeat_task = self.network.send_periodic(0x700 + self.host_node_id, bytes([NMT_OPERATIONAL]),
                                                           self.heartbeat_ms / 1000.0)
         if self.sync_period is not None:
             self.network.sync.start(self.sync_period)
 
-    def on_frame(self, key: int, data: bytes, timestamp: float) -> None:
+    def on_frame(self, key: int, data: bytes | bytearray, timestamp: float) -> None:
         """A frame with one of :attr:`keys` (on the loop). Frames too short for their service are counted, not
         passed to canopen (which would raise on them)."""
         can_id = key & ~EXT_FLAG
@@ -234,7 +235,7 @@ class Cia402Master:
             self.bad_frames["bad_dlc"] += 1
             return
         try:
-            self.network.notify(can_id, data, timestamp)
+            self.network.notify(can_id, bytearray(data), timestamp)
         except (struct.error, ValueError) as exc:  # a payload canopen cannot unpack
             self.bad_frames["undecodable"] += 1
             log.warning("CANopen frame 0x%03X %s refused: %s", can_id, bytes(data).hex(), exc)
@@ -329,8 +330,8 @@ class Cia402Master:
             for k in _UNUSED_PDO_NUMBERS:
                 if k in pdos.map:
                     value = 0x80000000 | rtr | (base + 0x100 * (k - 1) + n)
-                    _sdo(d, f"PDO mapping: disable {name}{k}",
-                         lambda m=pdos[k], v=value: setattr(m.com_record[1], "raw", v))
+                    _sdo(d, f"PDO mapping: disable {name}{k}", functools.partial(setattr, pdos[k].com_record[1],
+                                                                                     "raw", value))
         _sdo(d, f"SDO write 0x1017 producer heartbeat time = {self.heartbeat_ms} ms",
              lambda: setattr(sdo[0x1017], "raw", self.heartbeat_ms))
         if 0x1016 in od:
@@ -341,7 +342,7 @@ class Cia402Master:
         names = {0x6083: "profile acceleration", 0x6084: "profile deceleration", 0x6085: "quick stop deceleration"}
         for index, value in d.ramps.items():
             _sdo(d, f"SDO write 0x{index:04X} {names[index]} = {value}",
-                 lambda i=index, v=value: setattr(sdo[i], "raw", v))
+                 functools.partial(setattr, sdo[index], "raw", value))
         if d.mode == MODES["csv"] and self.sync_period is not None and 0x1006 in od:
             us = round(self.sync_period * 1e6)
             _sdo(d, f"SDO write 0x1006 communication cycle period = {us} µs", lambda: setattr(sdo[0x1006], "raw", us))
@@ -424,6 +425,9 @@ class Cia402Master:
         return True
 
     # ------------------------------------------------------------------ running (callbacks on the loop)
+    def _on_statusword_pdo(self, d: _Drive, pdo: Any) -> None:
+        self._on_statusword(d, pdo[0].raw)
+
     def _on_statusword(self, d: _Drive, statusword: int) -> None:
         d.statusword = statusword
         d.changed.set()
@@ -486,7 +490,7 @@ class Cia402Master:
             d.reason += f"; error code 0x603F = 0x{code:04X} ({desc})"
 
     def _spawn(self, coro: Awaitable[None]) -> None:
-        task = asyncio.get_running_loop().create_task(coro)  # type: ignore[arg-type]
+        task: asyncio.Task[None] = asyncio.get_running_loop().create_task(coro)  # type: ignore[arg-type]
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
 
@@ -553,7 +557,7 @@ class Cia402Master:
             if d.consumer and self.network.bus is not None:
                 d.node.sdo.RESPONSE_TIMEOUT = SHUTDOWN_SDO_TIMEOUT
                 try:
-                    await asyncio.to_thread(lambda d=d: setattr(d.node.sdo[0x1016][1], "raw", 0))
+                    await asyncio.to_thread(setattr, d.node.sdo[0x1016][1], "raw", 0)
                 except (SdoAbortedError, SdoCommunicationError, can.CanError) as exc:
                     log.warning("CiA 402 node %d: turning the heartbeat consumer off failed: %s", d.node_id, exc)
             d.phase = Phase.OFF

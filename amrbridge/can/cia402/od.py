@@ -27,6 +27,7 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
+from collections import OrderedDict
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -313,8 +314,8 @@ def build_database(spec: Any) -> Any:
             cycle = FEEDBACK_EVENT_MS if pdo is FEEDBACK and mode_of(link) == MODES["pv"] else None
             messages.append(Message(pdo.cob_id(link.node_id), names[pdo.name], start // 8, signals, cycle_time=cycle,
                                     comment=f"{pdo.name} of CiA 402 drive {link.node_id} (wheel {link.wheel})"))
-        state = Signal("NmtState", 0, 7, conversion=BaseConversion.factory(scale=1, offset=0, choices=dict(NMT_STATES),
-                                                                           is_float=False), minimum=0, maximum=127)
+        nmt = BaseConversion.factory(scale=1, offset=0, choices=OrderedDict(NMT_STATES), is_float=False)
+        state = Signal("NmtState", 0, 7, conversion=nmt, minimum=0, maximum=127)
         messages.append(Message(0x700 + link.node_id, names["HEARTBEAT"], 1, [state],
                                 comment=f"NMT heartbeat of CiA 402 drive {link.node_id}"))
     return Database(messages)

@@ -60,9 +60,10 @@ def _bound(model: DriveModel, i: int, axes: Sequence[float | None]) -> float | N
         for j in range(3):
             if abs(row[j]) <= _ZERO:
                 continue
-            if axes[j] is None:
+            bound = axes[j]
+            if bound is None:
                 return None
-            total += abs(float(row[j])) * axes[j]
+            total += abs(float(row[j])) * bound
         return total / gain
     ax, ay, az = axes
     if ax is None or ay is None or (az is None and w.l != 0.0):
