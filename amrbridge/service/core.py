@@ -112,7 +112,7 @@ class BridgeCore:
         self._tracking = TrackingCheck(model.wheel_names, sc.tracking.tolerance, sc.tracking.window,
                                        sc.tracking.acceleration)
         self._tracked_poses = 0  # counters.poses when the tracking check last ran
-        self.cia402: dict[str, Any] | None = None  # the CANopen master's report (…/status "cia402"), profile cia402
+        self.cia402: dict[str, Any] | None = None  # cia402 hook: the CANopen master's report (…/status "cia402")
 
     # ------------------------------------------------------------------ the state (one place)
     def _update_state(self, reason: Reason) -> None:
@@ -363,7 +363,7 @@ class BridgeCore:
         except FrameError:  # a custom DBC without those names: amr_drive's numbers
             return self.protocol.encode_heartbeat(2 if running else 1, counter)
 
-    # ------------------------------------------------------------------ CiA 402 drives (service/cia402_link.py)
+    # ------------------------------------------------------------------ cia402 hook: CiA 402 drives (cia402_link.py)
     def on_drive_faults(self, faults: Mapping[str, str], report: dict[str, Any]) -> None:
         """What the CANopen master says keeps each CiA 402 drive (by wheel) from driving — a fault, an EMCY, a
         restart, start-up or recovery in progress — and its report for ``…/status``. Each is a fault of the
@@ -406,7 +406,7 @@ class BridgeCore:
                                 for c, f in self.flags.items()},
                        "command_path": list(self.path.notes)},
         }
-        if self.cia402 is not None:
+        if self.cia402 is not None:  # cia402 hook
             status["cia402"] = self.cia402
         return status
 
