@@ -117,14 +117,17 @@ def installed(tmp_path_factory) -> Installed:
 def test_the_package_is_installed_not_linked(installed):
     res = installed.run(installed.bin("python"), "-c",
                         "import amrbridge, json, importlib.metadata as m; from amrbridge import resources; "
+                        "from amrbridge.can.cia402 import od; "
                         "print(json.dumps([amrbridge.__file__, m.distribution('amrbridge').read_text("
-                        "'direct_url.json'), [str(resources.dbc_file(n)) for n in resources.shipped_dbcs()]]))")
+                        "'direct_url.json'), [str(resources.dbc_file(n)) for n in resources.shipped_dbcs()], "
+                        "str(od.DEFAULT_EDS)]))")
     assert res.returncode == 0, res.stderr
-    module, direct_url, dbcs = json.loads(res.stdout)
+    module, direct_url, dbcs, eds = json.loads(res.stdout)
     site = installed.venv / "lib"
     assert Path(module).is_relative_to(site), module
     assert "editable" not in (direct_url or "")
     assert len(dbcs) == 3 and all(Path(p).is_relative_to(site) and Path(p).is_file() for p in dbcs)
+    assert Path(eds).is_relative_to(site) and Path(eds).is_file()  # the cia402 profile's generic drive
 
 
 @pytest.mark.install
