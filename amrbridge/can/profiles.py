@@ -2,8 +2,9 @@
 
 :class:`WheelLink` and :class:`ProtocolSpec` are what the config loader builds from the robot YAML;
 :func:`amrbridge.can.protocol.compile_protocol` turns them into a :class:`~amrbridge.can.protocol.Protocol`.
-A named profile ("amr_drive", "odrive", "vesc") fills every wheel's ``messages`` from its node id; a
-``messages`` mapping given with a named profile overrides single keys; "custom" needs the full mapping.
+A named profile ("amr_drive", "odrive", "vesc", "cia402") fills every wheel's ``messages`` from its node id; a
+``messages`` mapping given with a named profile overrides single keys; "custom" needs the full mapping. The
+"cia402" profile generates its DBC from each drive's EDS/DCF (``amrbridge/can/cia402/od.py``).
 
 ``messages`` keys (values are DBC names; see :data:`MESSAGE_KEYS` for the one-line meaning of each):
 
@@ -32,10 +33,12 @@ from pathlib import Path
 from types import MappingProxyType
 
 from amrbridge import resources
-from amrbridge.schema import NAME, Checked, Invalid, Rule, above, between, spec
+from amrbridge.schema import NAME, Checked, Invalid, Rule, above, between, gt, one_of, spec
 
 __all__ = [
     "ANGLE_UNITS",
+    "CIA402_KEYS",
+    "CIA402_MODES",
     "ERPM_UNITS",
     "MESSAGE_KEYS",
     "PROFILES",
@@ -127,6 +130,9 @@ RATE_UNITS: Mapping[str, float] = MappingProxyType({"rad/s": 1.0, "deg/s": math.
                                                     "rpm": TAU / 60.0})
 TICK_UNITS = frozenset({"ticks", "tick", "counts", "cnt"})
 ERPM_UNITS = frozenset({"ERPM", "erpm"})  # electrical rpm = motor rpm * pole_pairs
+CIA402_MODES = ("pv", "csv")  # profile velocity (3), cyclic synchronous velocity (9)
+#: the wheel keys only the cia402 profile reads
+CIA402_KEYS = ("eds", "mode", "velocity_factor")
 
 
 def _fail(path: str, message: str) -> Invalid:
@@ -165,6 +171,14 @@ class WheelLink(Checked):
                                                                           _dbc_names),
                                               doc="DBC message / signal / value names by key (table below); "
                                                   "overrides single keys of the profile's mapping")
+    eds: Path | None = spec(None, doc="cia402 only: the drive's EDS/DCF file (relative to the YAML file), checked "
+                                      "at load; null = the shipped generic CiA 402 velocity drive")
+    mode: str | None = spec(None, rule=one_of(*CIA402_MODES),
+                            doc="cia402 only: modes of operation, pv (profile velocity, 3) or csv (cyclic "
+                                "synchronous velocity, 9, SYNC at control_rate); null = pv")
+    velocity_factor: float | None = spec(None, rule=gt(0),
+                                         doc="cia402 only: drive velocity units per motor revolution per second "
+                                             "(60 for rpm); null = ticks_per_rev (counts/s, CiA 402's default)")
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -181,6 +195,8 @@ class Profile:
     node_ids: range | None
     defaults: Callable[[int, bool], dict[str, str]] | None
     ticks_per_rev: Callable[[WheelLink], int | None] = lambda link: link.ticks_per_rev
+    #: a profile whose DBC is generated from the spec (cia402: from the drives' EDS): spec → DBC path
+    generate: Callable[[ProtocolSpec], Path] | None = None
 
 
 def _amr_drive(n: int, steering: bool) -> dict[str, str]:
@@ -225,6 +241,18 @@ def _vesc(c: int, steering: bool) -> dict[str, str]:
     }
 
 
+def _cia402(n: int, steering: bool) -> dict[str, str]:
+    from amrbridge.can.cia402.od import wheel_messages  # canopen is imported only when the profile is used
+
+    return wheel_messages(n, steering)
+
+
+def _cia402_dbc(spec: ProtocolSpec) -> Path:
+    from amrbridge.can.cia402.od import generated_dbc
+
+    return generated_dbc(spec)  # a temp file until the compiler takes a cantools Database
+
+
 def _vesc_ticks(link: WheelLink) -> int:
     return link.ticks_per_rev if link.ticks_per_rev is not None else 6 * link.pole_pairs
 
@@ -233,6 +261,7 @@ PROFILES: Mapping[str, Profile] = MappingProxyType({
     "amr_drive": Profile("amr_drive", "amr_drive.dbc", range(1, 9), _amr_drive),
     "odrive": Profile("odrive", "odrive_cansimple.dbc", range(0, 64), _odrive),
     "vesc": Profile("vesc", "vesc.dbc", range(0, 256), _vesc, _vesc_ticks),
+    "cia402": Profile("cia402", None, range(1, 128), _cia402, generate=_cia402_dbc),
     "custom": Profile("custom", None, None, None),
 })
 
@@ -242,6 +271,9 @@ def dbc_path(spec: ProtocolSpec) -> Path:
     the profile's file shipped in ``amrbridge/data/dbc/``."""
     if spec.dbc is not None:
         return resources.resolve_dbc(spec.dbc)
+    generate = PROFILES[spec.profile].generate
+    if generate is not None:
+        return generate(spec)
     name = PROFILES[spec.profile].dbc_file
     assert name is not None
     return resources.dbc_file(name)
@@ -256,6 +288,7 @@ class ProtocolSpec:
     profile: str
     dbc: str | None
     wheels: tuple[WheelLink, ...]
+    host_node_id: int | None = None  # cia402: the host's own node id (its heartbeat, the drives' consumer)
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
@@ -297,6 +330,21 @@ class ProtocolSpec:
                 raise _fail(f"wheels[{i}].node_id", f"node id {link.node_id} is already used by wheel "
                                                      f"'{self.wheels[j].wheel}' (wheels[{j}])")
             nodes[link.node_id] = i
+        if self.profile != "cia402":
+            for i, link in enumerate(self.wheels):
+                for key in CIA402_KEYS:
+                    if getattr(link, key) is not None:
+                        raise _fail(f"wheels[{i}].{key}", "only for profile 'cia402'")
+        if self.host_node_id is not None:
+            if self.profile != "cia402":
+                raise _fail("host_node_id", "only for profile 'cia402'")
+            if (not isinstance(self.host_node_id, int) or isinstance(self.host_node_id, bool)
+                    or not 1 <= self.host_node_id <= 127):
+                raise _fail("host_node_id", f"expected a CANopen node id 1..127, got {self.host_node_id!r}")
+            if self.host_node_id in nodes:
+                j = nodes[self.host_node_id]
+                raise _fail("host_node_id", f"node id {self.host_node_id} is already used by wheel "
+                                            f"'{self.wheels[j].wheel}' (wheels[{j}])")
 
     def wheel_messages(self, index: int) -> dict[str, str]:
         """The effective mapping of wheel ``index``: profile defaults, then the wheel's own keys."""

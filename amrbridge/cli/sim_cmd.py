@@ -21,6 +21,7 @@ from amrbridge.errors import ConfigError
 
 if TYPE_CHECKING:
     from amrbridge.config import Config
+    from amrbridge.sim.cia402_drive import Cia402Firmware
     from amrbridge.sim.firmware import Firmware
 
 
@@ -52,6 +53,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         p.add_argument(flag, dest=_dest(flag), metavar=key.rpartition(".")[2].upper(), help=f"{help_text} ({key})")
     p.add_argument("--heartbeat-loss", dest=_dest("--heartbeat-loss"), action="store_true", default=None,
                    help="fault: no drive heartbeats (sim.heartbeat_loss)")
+    # cia402: fault injection of the CiA 402 drive simulator (amrbridge/sim/cia402_drive.py)
+    p.add_argument("--fault-node", type=_int, metavar="N", help="cia402: drive N faults (EMCY, statusword fault)")
+    p.add_argument("--emcy", type=_int, metavar="CODE", help="cia402: the fault's error code (default 0x2310)")
+    p.add_argument("--fault-after", type=positive_float, metavar="S",
+                   help="cia402: the fault comes S seconds after the drive is first enabled (default 1)")
     p.add_argument("--duration", type=positive_float, metavar="S", help="stop after S seconds")
     p.add_argument("--print-truth", action="store_true", help="print the final ground-truth pose as JSON")
 
@@ -75,6 +81,29 @@ def virtual_warning(cfg: Config) -> str:
             "simulator in-process")
 
 
+def _int(text: str) -> int:
+    return int(text, 0)  # 0x2310 as well as 8976
+
+
+def cia402_faults(args: argparse.Namespace, cfg: Config) -> dict[str, int | float]:
+    """The cia402 fault flags given, as Cia402Firmware keywords; UsageError names the flag."""
+    from amrbridge.cli import UsageError
+
+    given = {"fault_node": args.fault_node, "fault_code": args.emcy, "fault_after": args.fault_after}
+    flags = {"fault_node": "--fault-node", "fault_code": "--emcy", "fault_after": "--fault-after"}
+    for key, value in given.items():
+        if value is not None and cfg.protocol.profile != "cia402":
+            raise UsageError(f"{flags[key]}: only for profile cia402 (this robot uses {cfg.protocol.profile})")
+        if value is not None and key != "fault_node" and args.fault_node is None:
+            raise UsageError(f"{flags[key]}: needs --fault-node")
+    nodes = [link.node_id for link in cfg.protocol.wheels]
+    if args.fault_node is not None and args.fault_node not in nodes:
+        raise UsageError(f"--fault-node: no drive {args.fault_node} (nodes: {', '.join(map(str, nodes))})")
+    if args.emcy is not None and not 0 < args.emcy <= 0xFFFF:
+        raise UsageError(f"--emcy: an error code is 0x0001..0xFFFF, got {args.emcy:#x}")
+    return {k: v for k, v in given.items() if v is not None}
+
+
 def main(args: argparse.Namespace) -> int:
     given = overrides(args)
     channel = args.sim_channel
@@ -84,6 +113,7 @@ def main(args: argparse.Namespace) -> int:
             given.append(("--channel", "can.interface", "socketcan"))
             print(f"sim: --channel {channel}: SocketCAN (the config's can.interface is virtual)", file=sys.stderr)
     cfg = config_of(args, given)
+    args.cia402 = cia402_faults(args, cfg)
     try:
         return asyncio.run(_serve(cfg, args))
     except ConfigError as exc:  # a rule the simulator checks against the protocol (counter_start's range)
@@ -101,7 +131,12 @@ async def _serve(cfg: Config, args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):  # not the main thread
             loop.add_signal_handler(sig, stop.set)
-    fw = Firmware(cfg)
+    if cfg.protocol.profile == "cia402":  # the CiA 402 drive simulator (CANopen slaves)
+        from amrbridge.sim.cia402_drive import Cia402Firmware as Cia402Sim
+
+        fw: Firmware | Cia402Firmware = Cia402Sim(cfg, **args.cia402)
+    else:
+        fw = Firmware(cfg)
     if cfg.can.interface == "virtual":  # after the firmware's own checks: a bad flag stays one line
         print(virtual_warning(cfg), file=sys.stderr, flush=True)
     try:
@@ -136,7 +171,7 @@ async def _serve(cfg: Config, args: argparse.Namespace) -> int:
     return 0
 
 
-def _status(fw: Firmware) -> None:
+def _status(fw: Firmware | Cia402Firmware) -> None:
     pose, s = fw.truth_pose, fw.stats()
     bad = sum(s.bad_frames.values())
     print(f"sim: t={fw.plant.time:7.2f} s  truth x={pose.x:+.3f} y={pose.y:+.3f} θ={pose.theta:+.3f}  "

@@ -36,7 +36,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 
@@ -53,6 +53,9 @@ from amrbridge.service.handoff import CommandSlot, EstopSlot
 from amrbridge.service.publisher import Publisher
 from amrbridge.service.status import Counters, State
 from amrbridge.systemd import Notifier
+
+if TYPE_CHECKING:
+    from amrbridge.service.cia402_link import Cia402Link
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +80,12 @@ class Bridge:
         # every frame the bridge uses is resolved now: a missing message or signal fails construction
         self.protocol: Protocol = protocol if protocol is not None else compile_protocol(config.protocol)
         self.core = BridgeCore(config, self.protocol)
+        self.cia402: Cia402Link | None = None  # cia402 hook: the CANopen master of CiA 402 drives (its I/O)
+        if config.protocol.profile == "cia402":
+            from amrbridge.service.cia402_link import Cia402Link
+
+            self.cia402 = Cia402Link(config, self.protocol, self.core, forward=self._on_frames,
+                                     on_bus_off=lambda exc: self._on_link_error(self._reader, exc))
         self.firmware: Any = None
         self._entered = False
         self._closed = True
@@ -186,11 +195,18 @@ class Bridge:
         # before the bus is opened: a refused duplicate puts nothing (not even zero setpoints) on it
         await asyncio.to_thread(self._refuse_duplicate, zio)
         if self.simulate:
-            from amrbridge.sim.firmware import FirmwareThread
+            if self.cia402 is not None:  # cia402 hook: the simulated drives speak CANopen (canopen local nodes)
+                from amrbridge.sim.cia402_drive import Cia402Firmware
 
-            self.firmware = FirmwareThread(cfg, protocol=self.protocol)
+                self.firmware = Cia402Firmware(cfg, protocol=self.protocol)
+            else:  # on its own thread and loop: a stall of the bridge does not stall the drives
+                from amrbridge.sim.firmware import FirmwareThread
+
+                self.firmware = FirmwareThread(cfg, protocol=self.protocol)
             await self.firmware.__aenter__()
         self._open_link()
+        if self.cia402 is not None:  # cia402 hook: start-up of every drive before the core starts
+            await self.cia402.start()
         self.core.start(time.monotonic())  # timeouts count from here
         publisher = self._publisher = Publisher(zio, cfg.control, self.core.estimator.wheels)
         self._refresh_snapshot()
@@ -307,6 +323,8 @@ class Bridge:
                                ("status", self._status_loop()), ("watchdog", self._watchdog_loop()),
                                ("publish", self._publish_loop()), ("link", self._link_loop())):
                 self._tasks[name] = tg.create_task(coro, name=name)
+            if self.cia402 is not None:  # cia402 hook: the master's view to the core every control period
+                self._tasks["cia402"] = tg.create_task(self.cia402.run(), name="cia402")
 
     async def run(self) -> None:
         """Serve until :meth:`stop`. Re-raises if a supervised task died."""
@@ -350,6 +368,8 @@ class Bridge:
             self._send(self.core.zero_frames())
             await asyncio.sleep(min(0.05, self.core.period))
             self._send(self.core.zero_frames() + self.core.disable_frames())
+        if self.cia402 is not None:  # cia402 hook: after zero + disable: consumer off, host heartbeat, SYNC stop
+            await self.cia402.stop()
         self.core.shutdown()
         self.notifier.stopping()
         if self._publisher is not None:
@@ -374,8 +394,12 @@ class Bridge:
     # ------------------------------------------------------------------ the bus link
     def _open_link(self) -> None:
         """Open the bus and start its reader. Raises LinkError (nothing is left open then)."""
-        bus = open_bus_from_section(self.config.can, self.protocol.can_filters())
-        reader = FrameReader(bus, self._on_frames, lambda exc: self._on_link_error(reader, exc))
+        filters = self.protocol.can_filters()
+        if self.cia402 is not None:  # cia402 hook: + EMCY, SDO responses, statusword; the link routes the frames
+            filters += self.cia402.can_filters()
+        bus = open_bus_from_section(self.config.can, filters)
+        on_frames = self._on_frames if self.cia402 is None else self.cia402.on_frames
+        reader = FrameReader(bus, on_frames, lambda exc: self._on_link_error(reader, exc))
         try:
             reader.start()
         except BaseException:
@@ -383,6 +407,8 @@ class Bridge:
                 bus.shutdown()
             raise
         self._bus, self._reader, self._link_ok = bus, reader, True
+        if self.cia402 is not None:  # cia402 hook: the master sends on this bus (host heartbeat, SYNC)
+            self.cia402.attach(bus)
 
     def _close_link(self) -> None:
         """Stop the reader, close the bus (twice is safe)."""
@@ -395,7 +421,7 @@ class Bridge:
             with contextlib.suppress(Exception):
                 bus.shutdown()
 
-    def _on_link_error(self, reader: FrameReader, exc: BaseException) -> None:
+    def _on_link_error(self, reader: FrameReader | None, exc: BaseException) -> None:
         """The reader's error callback (on the loop): the link loop takes over."""
         if reader is not self._reader or self._closed:
             return  # a reader already replaced or a bridge on its way out
@@ -460,6 +486,8 @@ class Bridge:
                 except OSError as exc:  # the clear goes on: a restart would come up engaged (the safe side)
                     log.error("state file %s: cannot be written (%s)", sf.path, exc)
             core.on_estop_action(messages.EstopAction.CLEAR)
+        if self.cia402 is not None:  # cia402 hook: quick stop while latched, fault reset + enable on a clear
+            self.cia402.after_estop(core.estop)
         self._refresh_snapshot()
 
     # ------------------------------------------------------------------ data out
