@@ -51,6 +51,13 @@ CORE = (
     "amrbridge/schema.py",
     "amrbridge/config/schema.py",
     "amrbridge/service/core.py",
+    "amrbridge/service/command_path.py",
+    "amrbridge/service/frame_clock.py",
+    "amrbridge/service/status.py",
+    "amrbridge/calibration/**/*.py",
+    "amrbridge/can/cia402/state402.py",
+    "amrbridge/can/cia402/units.py",
+    "amrbridge/can/cia402/bus_errors.py",
     "amrbridge/service/core/**/*.py",
 )
 
@@ -59,20 +66,8 @@ CANTOOLS_OK = ("amrbridge/can/protocol.py", "amrbridge/can/protocol/compile*.py"
 
 FORBIDDEN = ("zenoh", "can", "canopen", "asyncio", "cantools")
 
-_VIA_FRAMES = ("amrbridge.can.protocol.frames → can (python-can: can.Message, the frame record the codecs "
-               "return) → asyncio; and cantools (EncodeError)")
 #: module → why it fails today. Strict: an entry for a module that passes fails, and must be removed.
-KNOWN: dict[str, str] = {
-    # the codecs build python-can's can.Message records (and catch cantools' EncodeError) when they encode
-    "amrbridge.can.protocol.frames": _VIA_FRAMES,
-    "amrbridge.can.protocol.host": "amrbridge.can.protocol.host → " + _VIA_FRAMES,
-    "amrbridge.can.protocol.drive": "amrbridge.can.protocol.drive → " + _VIA_FRAMES,
-    "amrbridge.can.protocol.compiled": "amrbridge.can.protocol.compiled → amrbridge.can.protocol.drive → "
-                                       + _VIA_FRAMES,
-    "amrbridge.can.protocol.compiler": "amrbridge.can.protocol.compiler → amrbridge.can.protocol.compiled → "
-                                       + _VIA_FRAMES,
-    "amrbridge.service.core": "amrbridge.service.core → the protocol codecs → " + _VIA_FRAMES,
-}
+KNOWN: dict[str, str] = {}
 
 # Runs in the fresh interpreter: argv[1] the module, argv[2] the forbidden top-level names (JSON).
 _PROBE = r"""

@@ -6,14 +6,15 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import bitstruct
-import can
-from cantools.database.errors import EncodeError
 
 from amrbridge.can.fastdecode import Decoder, Guard
 from amrbridge.can.protocol.records import EXT_MASK, STD_MASK, CanId, CommandKind, CounterSpec, FeedbackKind, FrameError
+
+if TYPE_CHECKING:
+    import can
 
 FLOAT32_MAX = 3.4028234663852886e38
 
@@ -44,6 +45,11 @@ class Frame:
         return self.decoder.unpack(data)
 
     def encode(self, values: Mapping[str, float], counter: int, timestamp: float) -> can.Message:
+        # python-can's Message is the frame record and cantools encodes it: imported here (a sys.modules lookup
+        # once loaded) so that importing the codecs loads neither, as the core's layering test requires
+        import can
+        from cantools.database.errors import EncodeError
+
         for name, value in values.items():
             if not math.isfinite(value):
                 raise self.error(FrameError.RANGE, f"signal '{name}' = {value!r} is not finite", name)
