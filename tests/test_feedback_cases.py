@@ -139,10 +139,13 @@ def test_replay_batch_and_live_agree_with_the_truth(tmp_path, name, case):
         assert batch is not None, reasons
         assert_same_steps(batch, replay_file(path, cfg, p))
 
-    # the live bridge: the very same code on the same frames
-    pose, seq, bad = asyncio.run(live(CFG / f"{name}.yaml", msgs))
-    assert bad == {} and seq == per_frame.steps
-    assert (pose.x, pose.y, pose.theta) == (per_frame.pose.x, per_frame.pose.y, per_frame.pose.theta)
+    # the live bridge: the very same code on the same frames (a CiA 402 bridge first brings its drives up over
+    # NMT/SDO, which these bare feedback frames cannot answer: its live leg is tests/test_cia402_bridge.py, whose
+    # candump log of a running bridge replays to that bridge's pose)
+    if cfg.protocol.profile != "cia402":
+        pose, seq, bad = asyncio.run(live(CFG / f"{name}.yaml", msgs))
+        assert bad == {} and seq == per_frame.steps
+        assert (pose.x, pose.y, pose.theta) == (per_frame.pose.x, per_frame.pose.y, per_frame.pose.theta)
 
     # the truth: the constant twist from the clock start (each wheel's first encoder frame, in cycle 0, is its
     # baseline; the clock starts at the latest of them) to the last step
