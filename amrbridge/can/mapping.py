@@ -29,13 +29,11 @@ from pathlib import Path
 from typing import Any
 
 from amrbridge import resources
-from amrbridge.can.profiles import PROFILES as _PROFILES
-from amrbridge.can.profiles import ProtocolSpec, WheelLink
+from amrbridge.can.profiles import PROFILES, ProtocolSpec, WheelLink
 from amrbridge.kinematics.model import DriveModel
 from amrbridge.kinematics.wheels import WheelType
 from amrbridge.schema import Checked, Invalid, between, one_of, spec
 
-PROFILES = tuple(_PROFILES)
 #: Encoder resolution assumed for amr_drive when the mapping gives none (ticks per motor revolution).
 DEFAULT_TICKS_PER_REV = 4096
 
@@ -119,7 +117,7 @@ def protocol_spec(section: ProtocolSection, model: DriveModel, base_dir: Path | 
         return spec
     except Invalid as exc:  # ProtocolSpec names wheels by index; the YAML by name
         if section.wheels is None and exc.path and exc.path.endswith(".node_id") and (
-                ids := _PROFILES[section.profile].node_ids) is not None:
+                ids := PROFILES[section.profile].node_ids) is not None:
             raise Invalid(f"the default node ids do not fit: {len(ordered)} wheels, profile {section.profile} has "
                           f"node ids {ids.start}..{ids.stop - 1}; map the wheels in protocol.wheels",
                           path="wheels") from None
