@@ -161,3 +161,32 @@ def test_the_drain_serves_python_cans_socketcan_bus_only_with_kernel_filters():
         assert drainer(virtual) is None
     finally:
         virtual.shutdown()
+
+
+def test_the_comparison_covers_every_attribute_python_cans_message_has():
+    # the drain builds a Message slot by slot: an attribute python-can added would be missing from it, and the
+    # equality above would not look at it
+    assert set(can.Message.__slots__) - {"__weakref__"} == set(FIELDS)
+    a, b = pair()
+    try:
+        b.send(build_can_frame(can.Message(arbitration_id=0x1ABCDE, is_extended_id=True, data=b"\x05")))
+        batch: list[can.Message] = []
+        drain(a, "can0", batch, 10)
+    finally:
+        a.close()
+        b.close()
+    (m,) = batch
+    assert type(m) is can.Message
+    assert m.equals(can.Message(arbitration_id=0x1ABCDE, is_extended_id=True, data=b"\x05", channel="can0",
+                                timestamp=m.timestamp), timestamp_delta=0.0)  # python-can's own comparison
+
+
+def test_a_python_can_whose_message_has_other_attributes_is_read_with_recv(monkeypatch):
+    import amrbridge.can.socketcan_drain as sd
+    bus = SocketPairBus()
+    try:
+        assert drainer(bus) is not None
+        monkeypatch.setattr(sd, "_SLOTS_KNOWN", False)  # as computed at import from such a Message
+        assert drainer(bus) is None
+    finally:
+        bus.shutdown()

@@ -26,7 +26,7 @@ try:  # python-can's SocketCAN layer imports on any OS; it only fails to open a 
 except ImportError:  # pragma: no cover - a python-can without it
     SocketcanBus = None  # type: ignore[assignment,misc]
 
-__all__ = ["Drain", "drain", "drainer"]
+__all__ = ["MESSAGE_FIELDS", "Drain", "drain", "drainer"]
 
 #: (can_id, len, flags, len8_dlc) of ``struct can_frame`` / ``canfd_frame`` (linux/can.h), data from byte 8
 _HEADER = struct.Struct("=IBB1xB")
@@ -39,6 +39,11 @@ _CANFD_BRS, _CANFD_ESI = 0x01, 0x02
 _DONTWAIT, _DONTROUTE = int(socket.MSG_DONTWAIT), int(socket.MSG_DONTROUTE)
 #: a CAN FD length the kernel reports, rounded up to a valid FD length (as python-can's dissect_can_frame)
 _FD_LEN = [next(n for n in (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64) if n >= k) for k in range(65)]
+
+#: every attribute of a can.Message; drain sets each (a python-can whose Message has others is read with recv)
+MESSAGE_FIELDS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "channel",
+                  "dlc", "data", "is_fd", "is_rx", "bitrate_switch", "error_state_indicator")
+_SLOTS_KNOWN = set(getattr(can.Message, "__slots__", ())) - {"__weakref__"} == set(MESSAGE_FIELDS)
 
 #: ``drain(batch, limit)``: appends up to ``limit`` ready frames to ``batch``; raises can.CanOperationError
 Drain = Callable[[list[can.Message], int], None]
@@ -55,6 +60,7 @@ def drain(sock: socket.socket, channel: str, batch: list[can.Message], limit: in
             something that is not a CAN frame; frames read before it are in ``batch``.
     """
     recvmsg, header, stamp, message = sock.recvmsg, _HEADER.unpack_from, _TIMESPEC.unpack_from, can.Message
+    new = message.__new__
     dontwait, dontroute, anc_size, mtu_fd = _DONTWAIT, _DONTROUTE, _ANCILLARY, _CANFD_MTU
     while len(batch) < limit:
         try:
@@ -83,19 +89,32 @@ def drain(sock: socket.socket, channel: str, batch: list[can.Message], limit: in
             ts = sec + nsec * 1e-9
         else:  # no stamp from the kernel (never on a python-can socket: it asks for SO_TIMESTAMPNS)
             ts = time.time()
-        ext = bool(can_id & _EFF)
-        batch.append(message(
-            timestamp=ts, channel=channel or (addr[0] if isinstance(addr, tuple) else addr),
-            arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF), is_extended_id=ext,
-            is_remote_frame=bool(can_id & _RTR), is_error_frame=bool(can_id & _ERR), is_fd=fd,
-            is_rx=not msg_flags & dontroute, bitrate_switch=bool(flags & _CANFD_BRS),
-            error_state_indicator=bool(flags & _CANFD_ESI), dlc=dlc, data=cf[8:8 + n]))
+        # a can.Message built slot by slot: python-can's keyword __init__ costs ~0.6 µs more per frame (drainer()
+        # takes this path only while Message's slots are the twelve set here, MESSAGE_FIELDS)
+        m = new(message)
+        m.timestamp = ts
+        m.channel = channel or (addr[0] if isinstance(addr, tuple) else addr)
+        if can_id & _EFF:
+            m.arbitration_id = can_id & 0x1FFFFFFF
+            m.is_extended_id = True
+        else:
+            m.arbitration_id = can_id & 0x7FF
+            m.is_extended_id = False
+        m.is_remote_frame = rtr = can_id & _RTR != 0
+        m.is_error_frame = can_id & _ERR != 0
+        m.is_fd = fd
+        m.is_rx = msg_flags & dontroute == 0
+        m.bitrate_switch = flags & _CANFD_BRS != 0
+        m.error_state_indicator = flags & _CANFD_ESI != 0
+        m.dlc = dlc
+        m.data = bytearray() if rtr else bytearray(cf[8:8 + n])  # a remote frame carries none (as __init__)
+        batch.append(m)
 
 
 def drainer(bus: can.BusABC) -> Drain | None:
     """The batch drain for ``bus`` when it is python-can's SocketCAN bus with kernel filtering, else None
     (read it with ``bus.recv``)."""
-    if SocketcanBus is None or not isinstance(bus, SocketcanBus):
+    if SocketcanBus is None or not isinstance(bus, SocketcanBus) or not _SLOTS_KNOWN:
         return None
     if bus.filters and not getattr(bus, "_is_filtered", False):  # python-can filters in software: keep recv
         return None
