@@ -17,7 +17,7 @@ from amrbridge import Bridge
 from amrbridge.can.protocol import FrameError
 from amrbridge.service import State
 from amrbridge.transport.zenoh_config import loopback_config
-from tests.helpers import ROOT, free_port, test_config, wait_for
+from tests.helpers import ROOT, free_port, running_bridge, test_config, wait_for
 
 
 def with_sim(cfg, **faults):
@@ -47,22 +47,16 @@ async def test_locked_wheel_trips_checks_3_and_4_with_the_wheel_named():
     cfg = with_sim(test_config(ROOT / "config" / "steered.yaml", port=port), lock_wheel="w2")
     cfg = dataclasses.replace(cfg, safety=dataclasses.replace(
         cfg.safety, tracking=dataclasses.replace(cfg.safety.tracking, action=cfg.safety.residual.action)))
-    async with Bridge(cfg, simulate=True) as bridge:
-        runner = asyncio.create_task(bridge.run())
-        try:
-            await wait_for(lambda: bridge.state is State.RUNNING, 15, "running")
-            drive = asyncio.create_task(command(bridge, port, (0.3, 0.0, 0.2), 3.0))
-            # while the wheels spin up and steer the residual may not single a wheel out; once steady it does
-            await wait_for(lambda: getattr(bridge.flags.get("residual"), "wheel", None) == "w2", 10,
-                           "slip check 3 (residual) naming w2")
-            status = bridge.status_dict()
-            await wait_for(lambda: "tracking" in bridge.flags, 10, "slip check 4 (commanded vs measured)")
-            assert bridge.flags["tracking"].wheel == "w2"
-            status["counters"] = bridge.status_dict()["counters"]
-            await drive
-        finally:
-            bridge.stop()
-            await runner
+    async with running_bridge(cfg) as bridge:
+        drive = asyncio.create_task(command(bridge, port, (0.3, 0.0, 0.2), 3.0))
+        # while the wheels spin up and steer the residual may not single a wheel out; once steady it does
+        await wait_for(lambda: getattr(bridge.flags.get("residual"), "wheel", None) == "w2", 10,
+                       "slip check 3 (residual) naming w2")
+        status = bridge.status_dict()
+        await wait_for(lambda: "tracking" in bridge.flags, 10, "slip check 4 (commanded vs measured)")
+        assert bridge.flags["tracking"].wheel == "w2"
+        status["counters"] = bridge.status_dict()["counters"]
+        await drive
     assert status["checks"]["slip"]["residual"]["wheel"] == "w2"
     assert status["counters"]["slip"]["residual"] >= 1 and status["counters"]["slip"]["tracking"] >= 1
     # while flagged, odometry ignored the locked wheel: it still followed the ground truth
@@ -72,18 +66,12 @@ async def test_locked_wheel_trips_checks_3_and_4_with_the_wheel_named():
 async def test_tracking_stop_action_zeroes_the_setpoints():
     port = free_port()
     cfg = with_sim(test_config(port=port), lock_wheel="right")  # differential: no redundancy, check 4 only
-    async with Bridge(cfg, simulate=True) as bridge:
-        runner = asyncio.create_task(bridge.run())
-        try:
-            await wait_for(lambda: bridge.state is State.RUNNING, 15, "running")
-            drive = asyncio.create_task(command(bridge, port, (0.3, 0.0, 0.0), 2.5))
-            await wait_for(lambda: "tracking" in bridge.flags, 10, "slip check 4")
-            assert bridge.flags["tracking"].wheel == "right"
-            await wait_for(lambda: not any(bridge.core.commanded), 5, "zero setpoints (action stop)")
-            await drive
-        finally:
-            bridge.stop()
-            await runner
+    async with running_bridge(cfg) as bridge:
+        drive = asyncio.create_task(command(bridge, port, (0.3, 0.0, 0.0), 2.5))
+        await wait_for(lambda: "tracking" in bridge.flags, 10, "slip check 4")
+        assert bridge.flags["tracking"].wheel == "right"
+        await wait_for(lambda: not any(bridge.core.commanded), 5, "zero setpoints (action stop)")
+        await drive
     assert "residual" not in bridge.flags  # a differential drive has no redundancy for check 3
 
 
@@ -102,19 +90,13 @@ async def test_heartbeat_loss_is_a_fault_with_zero_setpoints():
 
 async def test_feedback_loss_is_a_fault_and_recovery_resumes_without_a_jump():
     cfg = test_config()
-    async with Bridge(cfg, simulate=True) as bridge:
-        runner = asyncio.create_task(bridge.run())
-        try:
-            await wait_for(lambda: bridge.state is State.RUNNING, 15, "running")
-            fw = bridge.firmware
-            fw.link_faults = dataclasses.replace(fw.link_faults, drop_rate=1.0)  # every feedback frame lost
-            await wait_for(lambda: bridge.state is State.FAULT, 5, "feedback timeout fault")
-            assert "feedback:left" in bridge.fault_reasons
-            fw.link_faults = dataclasses.replace(fw.link_faults, drop_rate=0.0)
-            await wait_for(lambda: bridge.state is State.RUNNING, 5, "recovery")
-        finally:
-            bridge.stop()
-            await runner
+    async with running_bridge(cfg) as bridge:
+        fw = bridge.firmware
+        fw.link_faults = dataclasses.replace(fw.link_faults, drop_rate=1.0)  # every feedback frame lost
+        await wait_for(lambda: bridge.state is State.FAULT, 5, "feedback timeout fault")
+        assert "feedback:left" in bridge.fault_reasons
+        fw.link_faults = dataclasses.replace(fw.link_faults, drop_rate=0.0)
+        await wait_for(lambda: bridge.state is State.RUNNING, 5, "recovery")
 
 
 async def test_error_frames_are_counted_and_a_failed_bus_is_reopened():
@@ -148,24 +130,18 @@ async def test_error_frames_are_counted_and_a_failed_bus_is_reopened():
 async def test_cmd_vel_timeout_zeroes_within_timeout_plus_a_period(timeout):
     port = free_port()
     cfg = test_config(port=port, cmd_vel_timeout=timeout)
-    async with Bridge(cfg, simulate=True) as bridge:
-        runner = asyncio.create_task(bridge.run())
-        try:
-            await wait_for(lambda: bridge.state is State.RUNNING, 15, "running")
-            await command(bridge, port, (0.3, 0.0, 0.0), 0.5)
-            loop = asyncio.get_running_loop()
-            t_last = loop.time()
-            if timeout == 0.0:  # 0 disables the timeout, as in ros2_controllers: the last command holds
-                await asyncio.sleep(0.8)
-                assert any(bridge.core.commanded)
-            else:
-                await wait_for(lambda: not any(bridge.core.commanded), 5, "zero setpoints")
-                period = 1.0 / cfg.control.control_rate
-                # the last put was at most 0.05 s before t_last; Zenoh delivery and loop jitter: generous bound
-                assert loop.time() - t_last <= timeout + period + 0.5
-        finally:
-            bridge.stop()
-            await runner
+    async with running_bridge(cfg) as bridge:
+        await command(bridge, port, (0.3, 0.0, 0.0), 0.5)
+        loop = asyncio.get_running_loop()
+        t_last = loop.time()
+        if timeout == 0.0:  # 0 disables the timeout, as in ros2_controllers: the last command holds
+            await asyncio.sleep(0.8)
+            assert any(bridge.core.commanded)
+        else:
+            await wait_for(lambda: not any(bridge.core.commanded), 5, "zero setpoints")
+            period = 1.0 / cfg.control.control_rate
+            # the last put was at most 0.05 s before t_last; Zenoh delivery and loop jitter: generous bound
+            assert loop.time() - t_last <= timeout + period + 0.5
 
 
 async def test_a_stop_for_a_locked_wheel_latches_until_a_clear():

@@ -18,7 +18,7 @@ import pytest
 
 from amrbridge import Bridge, RobotClient
 from amrbridge.service import State
-from tests.helpers import free_port, query_set_pose, test_config, wait_for
+from tests.helpers import free_port, query_set_pose, running_bridge, test_config, wait_for
 from tests.test_bridge_e2e import Client
 
 V = 0.3  # m/s straight ahead
@@ -106,44 +106,38 @@ async def test_robot_client_and_the_cli_set_and_reset_the_pose_and_name_refusals
     port = free_port()
     cfg = test_config(port=port)
     endpoint = f"tcp/127.0.0.1:{port}"
-    async with Bridge(cfg, simulate=True) as bridge:
-        runner = asyncio.create_task(bridge.run())
-        try:
-            await wait_for(lambda: bridge.state is State.RUNNING, 15, "running")
-            async with RobotClient(endpoint) as robot:
-                reply = await robot.set_pose(1.5, -0.25, 3 * math.pi / 2)
-                assert reply is not None and reply["ok"] is True
-                # theta wrapped into (−π, π]: 3π/2 is −π/2
-                assert reply["pose"] == pytest.approx({"x": 1.5, "y": -0.25, "theta": -math.pi / 2})
-                await wait_for(lambda: bridge.counters.poses > 0 and abs(bridge.pose.x - 1.5) < 1e-3, 5, "the set")
-                refused = await robot.set_pose(2e7, 0.0, 0.0)  # beyond MAX_POSE_COORDINATE: the core's rule
-                assert refused == {"ok": False, "reason": "range", "detail": refused["detail"]}
-                assert "x" in refused["detail"]
-                with pytest.raises(ValueError, match="theta"):
-                    await robot.set_pose(0.0, 0.0, math.nan)  # refused before it leaves the client
-            cli = [sys.executable, "-m", "amrbridge", "pose", "--connect", endpoint]
-            run = await asyncio.create_subprocess_exec(*cli, "--set=-1,2,90deg", stdout=subprocess.PIPE,
-                                                       stderr=subprocess.PIPE)
-            out, err = await asyncio.wait_for(run.communicate(), 60)
-            assert run.returncode == 0, err.decode()
-            printed = json.loads(out)
-            assert printed["ok"] is True and printed["pose"] == pytest.approx({"x": -1.0, "y": 2.0,
-                                                                               "theta": math.pi / 2})
-            await wait_for(lambda: abs(bridge.pose.y - 2.0) < 1e-3, 5, "the CLI's set")
-            run = await asyncio.create_subprocess_exec(*cli, "--reset", stdout=subprocess.PIPE,
-                                                       stderr=subprocess.PIPE)
-            out, err = await asyncio.wait_for(run.communicate(), 60)
-            assert run.returncode == 0, err.decode()
-            assert json.loads(out)["pose"] == {"x": 0.0, "y": 0.0, "theta": 0.0}
-            await wait_for(lambda: math.hypot(bridge.pose.x, bridge.pose.y) < 1e-3, 5, "the reset")
-            run = await asyncio.create_subprocess_exec(*cli, "--set=1e8,0,0", stdout=subprocess.PIPE,
-                                                       stderr=subprocess.PIPE)
-            out, err = await asyncio.wait_for(run.communicate(), 60)
-            assert run.returncode == 1 and out == b"" and "refused (range)" in err.decode(), err.decode()
-            counters = bridge.status_dict()["counters"]
-        finally:
-            bridge.stop()
-            await runner
+    async with running_bridge(cfg) as bridge:
+        async with RobotClient(endpoint) as robot:
+            reply = await robot.set_pose(1.5, -0.25, 3 * math.pi / 2)
+            assert reply is not None and reply["ok"] is True
+            # theta wrapped into (−π, π]: 3π/2 is −π/2
+            assert reply["pose"] == pytest.approx({"x": 1.5, "y": -0.25, "theta": -math.pi / 2})
+            await wait_for(lambda: bridge.counters.poses > 0 and abs(bridge.pose.x - 1.5) < 1e-3, 5, "the set")
+            refused = await robot.set_pose(2e7, 0.0, 0.0)  # beyond MAX_POSE_COORDINATE: the core's rule
+            assert refused == {"ok": False, "reason": "range", "detail": refused["detail"]}
+            assert "x" in refused["detail"]
+            with pytest.raises(ValueError, match="theta"):
+                await robot.set_pose(0.0, 0.0, math.nan)  # refused before it leaves the client
+        cli = [sys.executable, "-m", "amrbridge", "pose", "--connect", endpoint]
+        run = await asyncio.create_subprocess_exec(*cli, "--set=-1,2,90deg", stdout=subprocess.PIPE,
+                                                   stderr=subprocess.PIPE)
+        out, err = await asyncio.wait_for(run.communicate(), 60)
+        assert run.returncode == 0, err.decode()
+        printed = json.loads(out)
+        assert printed["ok"] is True and printed["pose"] == pytest.approx({"x": -1.0, "y": 2.0,
+                                                                           "theta": math.pi / 2})
+        await wait_for(lambda: abs(bridge.pose.y - 2.0) < 1e-3, 5, "the CLI's set")
+        run = await asyncio.create_subprocess_exec(*cli, "--reset", stdout=subprocess.PIPE,
+                                                   stderr=subprocess.PIPE)
+        out, err = await asyncio.wait_for(run.communicate(), 60)
+        assert run.returncode == 0, err.decode()
+        assert json.loads(out)["pose"] == {"x": 0.0, "y": 0.0, "theta": 0.0}
+        await wait_for(lambda: math.hypot(bridge.pose.x, bridge.pose.y) < 1e-3, 5, "the reset")
+        run = await asyncio.create_subprocess_exec(*cli, "--set=1e8,0,0", stdout=subprocess.PIPE,
+                                                   stderr=subprocess.PIPE)
+        out, err = await asyncio.wait_for(run.communicate(), 60)
+        assert run.returncode == 1 and out == b"" and "refused (range)" in err.decode(), err.decode()
+        counters = bridge.status_dict()["counters"]
     assert counters["pose_resets"] == 3 and counters["refused_poses"] == {"range": 2}
     # nothing answers once the bridge is gone: exit 1, naming the key
     run = await asyncio.create_subprocess_exec(sys.executable, "-m", "amrbridge", "pose", "--connect", endpoint,
