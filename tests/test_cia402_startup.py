@@ -110,9 +110,13 @@ def state(statusword: int) -> str:
 
 
 def spy_log(spy: can.BusABC) -> list[can.Message]:
+    """What the spy received, in send order. Not in arrival order: the virtual bus puts a frame into its receivers'
+    queues one by one, so a drive can answer a SYNC or a controlword before the spy has it; each frame's stamp is
+    taken at its send, before any receiver sees it."""
     out = []
     while (m := spy.recv(0)) is not None:
         out.append(m)
+    out.sort(key=lambda m: m.timestamp)
     return out
 
 
