@@ -5,6 +5,9 @@ BIN    := $(VENV)/bin
 # `make run` installs what running needs; `make test` (and lint, bench) adds the test extras on top.
 RUN_STAMP  := $(VENV)/.installed-run
 TEST_STAMP := $(VENV)/.installed-test
+# host-test workers (pytest-xdist): the suite mostly waits on a bridge, a bus or a peer, so 3 on 2 cores halves
+# its time; TEST_WORKERS=0 runs it in this one process
+TEST_WORKERS ?= 3
 
 .PHONY: run test test-host test-vcan lint bench clean venv
 
@@ -29,7 +32,7 @@ run: $(RUN_STAMP)
 test: test-host test-vcan
 
 test-host: $(TEST_STAMP)
-	$(BIN)/python -m pytest -m "not vcan" -q
+	$(BIN)/python -m pytest -m "not vcan" -q -n $(TEST_WORKERS) --dist worksteal
 
 test-vcan: $(TEST_STAMP)
 	$(BIN)/python tests/vm/run_vcan_tests.py

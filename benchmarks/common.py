@@ -224,7 +224,11 @@ def source_tree(commit: str = BASELINE) -> Path:
                        cwd=ROOT, check=True, timeout=60)
         with tarfile.open(archive) as tar:
             tar.extractall(Path(tmp) / "tree", filter="data")
-        (Path(tmp) / "tree").rename(dest)
+        try:
+            (Path(tmp) / "tree").rename(dest)
+        except OSError:  # another process (a parallel test worker) extracted it meanwhile
+            if not (dest / "amrbridge" / "__init__.py").is_file():
+                raise
     return dest
 
 
