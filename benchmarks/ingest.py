@@ -516,6 +516,22 @@ async def breakdown(cfg_name: str, args, rep: Reporter) -> None:
             for bt in common.batches(frames, args.batch):
                 bridge._on_frames(bt)
             r["on_frames_total"] = (time.perf_counter() - t) / n * 1e6
+            # the same path woken as the live bridge is: 16 frames every 2 ms (a saturated bus at the default
+            # read period), the thread asleep in between vs spinning in between (this thread's CPU in the calls)
+            for idle in ("sleep", "spin"):
+                bridge.core.feedback.rebaseline()
+                cpu = 0
+                for bt in common.batches(frames, 16):
+                    if idle == "sleep":
+                        time.sleep(0.002)
+                    else:
+                        end = time.perf_counter() + 0.002
+                        while time.perf_counter() < end:
+                            pass
+                    t0 = time.thread_time_ns()
+                    bridge._on_frames(bt)
+                    cpu += time.thread_time_ns() - t0
+                r[f"on_frames_16_after_2ms_{idle}"] = cpu / n / 1e3
             for key, v in r.items():
                 results.setdefault(key, []).append(v)
             await asyncio.sleep(0.05)

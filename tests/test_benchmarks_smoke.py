@@ -20,7 +20,8 @@ BENCH = ROOT / "benchmarks"
 EXPECTED = {
     "ingest": ["differential.max.direct.cpu_per_frame", "differential.max.naive.cpu_per_frame",
                "differential.max.ratio.naive_over_direct", "differential.paced.e2e.cpu_per_frame",
-               "breakdown.differential.step.forward", "profile.differential.",
+               "breakdown.differential.step.forward", "breakdown.differential.on_frames_16_after_2ms_sleep",
+               "breakdown.differential.on_frames_16_after_2ms_spin", "profile.differential.",
                "core.mecanum.old.cpu_per_frame", "core.mecanum.new.cpu_per_frame",
                "core.mecanum.ratio.new_over_old", "core.mecanum.new.frame_clock_per_frame",
                "differential.paced.e2e_read0ms.cpu_per_frame", "differential.paced.ratio.e2e_read0ms_over_e2e",
