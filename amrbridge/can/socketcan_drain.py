@@ -5,8 +5,8 @@ python-can's ``bus.recv(0)`` on SocketCAN costs ~5 µs per frame (a ``select`` p
 1 Mbit/s bus (~8 k frames/s) that alone is 4 % of a core. :func:`drain` reads every ready frame with one
 non-blocking ``recvmsg`` each (``MSG_DONTWAIT``: no ``select``), decodes the kernel's ``struct can_frame`` /
 ``canfd_frame`` and its ``SO_TIMESTAMPNS`` stamp exactly as python-can's ``capture_message`` does, and builds
-the same ``can.Message`` (tests/test_socketcan_drain.py holds the two equal on random frames; ~2 µs per frame,
-``benchmarks/saturated.py`` side by side).
+the same ``can.Message``, set slot by slot (tests/test_socketcan_drain.py holds the two equal on random frames;
+~1.7 µs per frame against python-can's 5.3, ``benchmarks/socketcan_read.py`` side by side).
 
 It applies to a python-can ``SocketcanBus`` whose filters are the kernel's (python-can falls back to filtering
 in ``recv`` when the kernel refused them: then :func:`drainer` says no and the caller keeps ``recv``).
