@@ -17,6 +17,8 @@ unmatched. A sender thread puts the frames on a python-can virtual bus (``--fram
   default read period only;
 - ``naive``: ingest.py's naive pipeline (Notifier, cantools decode, numpy lstsq, one JSON put per frame);
 - ``sender``: the sender thread alone on a bus nobody reads (the share every variant above includes).
+- ``machine.sleep_2ms_cpu``: the CPU one ``time.sleep`` of the read period costs this thread, before any work: the
+  floor every loop wake-up pays (tens of µs on a VM, a few on bare metal).
 
 The frames carry the drives' heartbeats (10 Hz) and the bridge holds a command equal to the encoders' motion,
 so it measures a ``running`` bridge (setpoints at the control rate), not one in fault; it warns if not.
@@ -188,6 +190,16 @@ async def run_naive(cfg, sets, rate) -> dict[str, float]:
             "frames_per_s": n / clk.wall}
 
 
+def sleep_cpu(period: float, seconds: float) -> float:
+    """µs of this thread's CPU per ``time.sleep(period)``: what idling and waking costs here, before any work (on
+    a VM, the hypervisor's exits for the timer and the wake-up are charged to the sleeping thread)."""
+    n = max(5, int(seconds / period))
+    t = time.thread_time_ns()
+    for _ in range(n):
+        time.sleep(period)
+    return (time.thread_time_ns() - t) / n / 1e3
+
+
 async def amain(args) -> int:
     from amrbridge.config import CanSection
 
@@ -212,11 +224,13 @@ async def amain(args) -> int:
     common.socket_frames_file(sets, path)
     out: dict[str, dict[str, list[float]]] = {}
     for r in range(args.runs):
-        order = ["sender", *variants, "naive"]
+        order = ["sender", "sleep", *variants, "naive"]
         order = order[r % len(order):] + order[:r % len(order)]
         for v in order:
             if v == "sender":
                 res = {"cpu_pct": await run_sender(base, sets, rate)}
+            elif v == "sleep":
+                res = {"cpu_us": sleep_cpu(CanSection().read_period, min(1.0, args.seconds))}
             elif v == "naive":
                 res = await run_naive(base, sets, rate)
             else:
@@ -230,6 +244,9 @@ async def amain(args) -> int:
     snd = out["sender"]["cpu_pct"]
     load = f"{args.frames_per_s:g} frames/s paced, differential, 5 topics subscribed"
     rep.figure("sender.cpu_pct", snd, "%", load=load, note="the sender thread alone (in every variant)")
+    period_ms = CanSection().read_period * 1e3
+    rep.figure(f"machine.sleep_{period_ms:g}ms_cpu", out["sleep"]["cpu_us"], "us",
+               note=f"CPU of one time.sleep({period_ms:g} ms) on this machine: every loop wake-up pays it")
     tmp.cleanup()
     for v in (*variants, "naive"):
         r = out[v]

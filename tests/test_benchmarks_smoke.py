@@ -41,7 +41,7 @@ EXPECTED = {
              "check.memoryview_refused"],
     "socketcan_read": ["hot.recv.cpu_per_frame", "hot.old.cpu_per_frame", "hot.new.cpu_per_frame",
                        "hot.ratio.new_over_old", "16@2ms.new.cpu_per_frame", "16@2ms.ratio.recv_over_new"],
-    "saturated": ["sender.cpu_pct", "bridge.read_0ms.share_pct", "bridge.read_2ms.share_pct",
+    "saturated": ["sender.cpu_pct", "machine.sleep_2ms_cpu", "bridge.read_0ms.share_pct", "bridge.read_2ms.share_pct",
                   "bridge_fd.read_0ms.share_pct", "bridge_fd.read_2ms.reads_per_s", "bridge_fd_recv.read_2ms.share_pct",
                   "ratio.naive_over_bridge_fd_recv", "naive.share_pct",
                   "ratio.naive_over_bridge"],
