@@ -259,6 +259,8 @@ async def amain(args) -> int:
             rep.figure(f"{v}.reads_per_s", r["reads_per_s"], "1/s", load=load, note="batches read (loop wake-ups)")
         if "idle_pct" in r:
             rep.figure(f"{v}.idle_pct", r["idle_pct"], "%", note="the bridge running, no frames")
+            rep.figure(f"{v}.frames_pct", [b - i for b, i in zip(share, r["idle_pct"], strict=True)], "%", load=load,
+                       note="share minus idle, same run: what the frames and their poses add")
             rep.figure(f"{v}.received_pct", r["received_pct"], "%", note="poses the subscriber got on every key")
         if v != "naive":
             rep.figure(f"ratio.naive_over_{v}", [(n - s) / max(1e-9, b) for n, b, s in
