@@ -53,6 +53,20 @@ def pair() -> tuple[socket.socket, socket.socket]:
     return a, b
 
 
+def drained_one(msg: can.Message) -> can.Message:
+    """``msg`` sent as the kernel's frame through a socket pair, and the one message the drain reads back."""
+    a, b = pair()
+    try:
+        b.send(build_can_frame(msg))
+        batch: list[can.Message] = []
+        drain(a, "can0", batch, 10)
+    finally:
+        a.close()
+        b.close()
+    (m,) = batch
+    return m
+
+
 def as_dict(m: can.Message) -> dict:
     return {f: getattr(m, f) for f in FIELDS}
 
@@ -90,15 +104,7 @@ def test_every_datagram_reads_as_python_cans_capture_message_reads_it(frames, ch
     data=st.binary(max_size=8), is_remote_frame=st.booleans(), is_error_frame=st.booleans()))
 @settings(max_examples=100, deadline=None)
 def test_a_frame_python_can_builds_comes_back_with_its_fields(msg):
-    a, b = pair()
-    try:
-        b.send(build_can_frame(msg))
-        batch: list[can.Message] = []
-        drain(a, "can0", batch, 10)
-    finally:
-        a.close()
-        b.close()
-    (m,) = batch
+    m = drained_one(msg)
     assert (m.arbitration_id, bytes(m.data), m.dlc, m.is_remote_frame, m.is_error_frame, m.is_extended_id) == (
         msg.arbitration_id, bytes(msg.data), len(msg.data), msg.is_remote_frame, msg.is_error_frame, False)
 
@@ -167,15 +173,7 @@ def test_the_comparison_covers_every_attribute_python_cans_message_has():
     # the drain builds a Message slot by slot: an attribute python-can added would be missing from it, and the
     # equality above would not look at it
     assert set(can.Message.__slots__) - {"__weakref__"} == set(FIELDS)
-    a, b = pair()
-    try:
-        b.send(build_can_frame(can.Message(arbitration_id=0x1ABCDE, is_extended_id=True, data=b"\x05")))
-        batch: list[can.Message] = []
-        drain(a, "can0", batch, 10)
-    finally:
-        a.close()
-        b.close()
-    (m,) = batch
+    m = drained_one(can.Message(arbitration_id=0x1ABCDE, is_extended_id=True, data=b"\x05"))
     assert type(m) is can.Message
     assert m.equals(can.Message(arbitration_id=0x1ABCDE, is_extended_id=True, data=b"\x05", channel="can0",
                                 timestamp=m.timestamp), timestamp_delta=0.0)  # python-can's own comparison
