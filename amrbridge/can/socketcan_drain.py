@@ -53,7 +53,9 @@ def drain(sock: socket.socket, channel: str, batch: list[can.Message], limit: in
     """Append every ready frame (at most ``limit`` in all) of SocketCAN raw socket ``sock`` to ``batch``.
 
     ``channel`` names the frames; ``""`` (a socket bound to every interface) takes each frame's interface
-    from its source address, as python-can does. Returns when the socket is empty.
+    from its source address, as python-can does. Returns when the socket is empty. The messages are complete only
+    while ``can.Message`` has exactly the slots in :data:`MESSAGE_FIELDS`: call it through :func:`drainer`,
+    which checks that once.
 
     Raises:
         can.CanOperationError: the socket failed (the interface went down, the socket was closed) or gave
