@@ -58,6 +58,22 @@ async def wait_for(pred: Callable[[], object], timeout: float, what: str) -> Non
         await asyncio.sleep(0.02)
 
 
+async def poll_in_thread(fetch: Callable[[], list], pred: Callable[[list], object], timeout: float,
+                         what: str) -> list:
+    """Call the blocking ``fetch`` (a liveliness or queryable get) in a thread until ``pred`` holds for what it
+    returned; that list. A token reaches a peer some time after it is declared, later still through a router
+    and on a loaded machine: one get can come back empty although the token is there a moment later."""
+    loop = asyncio.get_running_loop()
+    end = loop.time() + timeout
+    while True:
+        got = await asyncio.to_thread(fetch)
+        if pred(got):
+            return got
+        if loop.time() > end:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}; last got {got}")
+        await asyncio.sleep(0.1)
+
+
 @contextlib.asynccontextmanager
 async def running_bridge(cfg: Config, *, simulate: bool = True, timeout: float = 15.0):
     """A Bridge (with its simulated drives) entered, running and ``running``; stopped and awaited after."""

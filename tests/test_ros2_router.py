@@ -14,7 +14,7 @@ from amrbridge import Bridge
 from amrbridge.errors import ConfigError, LinkError
 from amrbridge.service import State
 from amrbridge.transport.zenoh_config import from_mapping, loopback_config, open_session
-from tests.helpers import ROOT, free_port, test_config, wait_for
+from tests.helpers import ROOT, free_port, poll_in_thread, test_config, wait_for
 from tests.test_ros2_wire import at_rest
 
 H_ODOM = "RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0"
@@ -64,8 +64,10 @@ async def test_the_bridge_as_a_peer_of_an_existing_router():
                 runner = asyncio.create_task(bridge.run())
                 try:
                     await wait_for(lambda: bridge.state is State.RUNNING and len(odom) > 10, 15, "odom via the router")
-                    tokens = [str(r.ok.key_expr) for r in node.liveliness().get("@ros2_lv/0/**", timeout=5.0)
-                              if r.ok is not None]
+                    tokens = await poll_in_thread(
+                        lambda: [str(r.ok.key_expr) for r in node.liveliness().get("@ros2_lv/0/**", timeout=5.0)
+                                 if r.ok is not None],
+                        lambda ts: any(t.endswith("/NN/%/%r1/amrbridge") for t in ts), 15, "the node's token")
                     cmd = b"\x00\x01\x00\x00" + struct.pack("<6d", 0.4, 0, 0, 0, 0, 0)  # a Twist, vx = 0.4
                     end = asyncio.get_running_loop().time() + 0.8
                     while asyncio.get_running_loop().time() < end:

@@ -21,7 +21,7 @@ from rosbags.typesys import Stores, get_typestore
 from amrbridge import Bridge
 from amrbridge.service import State
 from amrbridge.transport.zenoh_config import loopback_config
-from tests.helpers import free_port, test_config, wait_for
+from tests.helpers import free_port, poll_in_thread, test_config, wait_for
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 H_ODOM = "RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0"
@@ -129,7 +129,8 @@ async def test_keys_tokens_attachments_and_cdr_as_a_ros_node_sees_them():
         try:
             await wait_for(lambda: bridge.state is State.RUNNING, 15, "running")
             (zid,) = [str(z) for z in peer.session.info.routers_zid()]
-            tokens = await asyncio.to_thread(peer.tokens)
+            tokens = await poll_in_thread(peer.tokens, lambda ts: sum(t.split("/")[2] == zid for t in ts) >= 7, 15,
+                                          "the node's token and its six endpoints'")
             await drive(peer, CMD_STAMPED, lambda: twist_stamped(0.4, 0.0, 0.6), 1.5)  # a ROS node turning the robot
             await wait_for(lambda: at_rest(bridge), 15, "the robot at rest")
             n = {k: peer.count(k) for k in KEYS}
