@@ -19,8 +19,8 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-BENCHES = ("ingest", "saturated", "socketcan_read", "latency", "puts", "bench_replay", "kinematics", "soak", "fleet",
-           "ros2")
+BENCHES = ("ingest", "saturated", "socketcan_read", "setpoints", "latency", "puts", "bench_replay", "kinematics",
+           "soak", "fleet", "ros2")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -48,6 +48,7 @@ CORE = (
     "amrbridge/can/protocol.py",
     "amrbridge/can/protocol/**/*.py",
     "amrbridge/can/fastdecode.py",
+    "amrbridge/can/fastencode.py",
     "amrbridge/messages.py",
     "amrbridge/schema.py",
     "amrbridge/config/schema.py",

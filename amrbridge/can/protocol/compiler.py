@@ -18,6 +18,7 @@ from typing import Any
 
 from amrbridge.can import profiles as P
 from amrbridge.can.fastdecode import compile_decoder, crc8_sae_j1850_state, make_crc8_sae_j1850
+from amrbridge.can.fastencode import compile_encoder
 from amrbridge.can.profiles import ProtocolSpec
 from amrbridge.can.protocol.compiled import Protocol
 from amrbridge.can.protocol.frames import CommandPlan, Frame, Role, RxRoles, WheelPlan, frame_guard
@@ -94,7 +95,8 @@ class _Compiler:
         frame = Frame(message, cid, MappingProxyType(base), None if counter is None else counter.name,
                       None if counter is None else 1 << counter.length, crc_fn, crc_init,
                       compile_decoder(message, checked=checked, guard=guard),
-                      frozenset(s.name for s in message.signals if s.is_float and s.length == 32))
+                      frozenset(s.name for s in message.signals if s.is_float and s.length == 32),
+                      compile_encoder(message))
         self.frames[message.name] = frame
         return frame
 

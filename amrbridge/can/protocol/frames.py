@@ -8,9 +8,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-import bitstruct
-
 from amrbridge.can.fastdecode import Decoder, Guard
+from amrbridge.can.fastencode import Encoder
 from amrbridge.can.protocol.records import EXT_MASK, STD_MASK, CanId, CommandKind, CounterSpec, FeedbackKind, FrameError
 
 if TYPE_CHECKING:
@@ -32,6 +31,7 @@ class Frame:
     crc_init: int | None
     decoder: Decoder
     float32: frozenset[str]
+    encoder: Encoder  # the payload of a full signal mapping: cantools' strict encode, precompiled
 
     @property
     def label(self) -> str:
@@ -45,10 +45,9 @@ class Frame:
         return self.decoder.unpack(data)
 
     def encode(self, values: Mapping[str, float], counter: int, timestamp: float) -> can.Message:
-        # python-can's Message is the frame record and cantools encodes it: imported here (a sys.modules lookup
-        # once loaded) so that importing the codecs loads neither, as the core's layering test requires
+        # python-can's Message is the frame record: imported here (a sys.modules lookup once loaded) so that
+        # importing the codecs does not load it, as the core's layering test requires
         import can
-        from cantools.database.errors import EncodeError
 
         for name, value in values.items():
             if not math.isfinite(value):
@@ -60,8 +59,8 @@ class Frame:
             assert self.counter_modulus is not None  # the compiler sets both or neither
             signals[self.counter] = counter % self.counter_modulus
         try:
-            data = bytearray(self.message.encode(signals, scaling=True, strict=True))
-        except (EncodeError, ValueError, OverflowError, bitstruct.Error) as e:
+            data = self.encoder.pack(signals)
+        except (ValueError, OverflowError) as e:  # EncodeRefused, or cantools' conversion of a NaN / inf
             raise self.error(FrameError.RANGE, str(e)) from None
         if self.crc is not None:
             data[-1] = self.crc(data)
