@@ -19,11 +19,13 @@ from amrbridge.can.protocol import FrameError, ProtocolSpec, WheelLink, compile_
 
 DBC_DIR = Path(__file__).resolve().parents[1] / "amrbridge" / "data" / "dbc"
 
-LAYOUTS_DBC = """VERSION ""
+HEADER = """VERSION ""
 NS_ :
 BS_:
 BU_: HOST DRV
+"""
 
+LAYOUTS_DBC = HEADER + """
 BO_ 300 MOTO: 8 HOST
  SG_ Nib : 7|4@0+ (1,0) [0|9] "" DRV
  SG_ SNib : 3|4@0- (0.5,1) [-2|4] "" DRV
@@ -59,11 +61,7 @@ SIG_VALTYPE_ 302 F64 : 2;
 VAL_ 300 Mode 0 "OFF" 1 "ON" 2 "AUTO" 7 "SNA" ;
 """
 
-OVERLAP_DBC = """VERSION ""
-NS_ :
-BS_:
-BU_: HOST DRV
-
+OVERLAP_DBC = HEADER + """
 BO_ 310 OVERLAP: 2 HOST
  SG_ Low : 0|8@1+ (1,0) [0|255] "" DRV
  SG_ Mid : 4|4@1+ (1,0) [0|15] "" DRV
