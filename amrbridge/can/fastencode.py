@@ -9,8 +9,9 @@ skipped for a raw value in the signal's value table), and the layouts the decode
 (:func:`~amrbridge.can.fastdecode.signal_layout`): one ``struct`` ``pack_into`` per byte-aligned field, a
 shift and a mask per bit field. Why: ``cantools.Message.encode`` in strict mode costs ~6 µs per frame (its
 generic checks of the signal mapping, two bitstruct packs, big-integer unions), the generated code ~1.5 µs;
-a control tick sends one setpoint per wheel (``benchmarks/setpoints.py``: a tick's frames 2.4× cheaper). A message the layouts do not cover (multiplexed, a field straddling bytes, overlapping
-signals) and a mapping with other names than the message's signals go to cantools itself.
+a control tick sends one setpoint per wheel (``benchmarks/setpoints.py``: a tick's frames 2.4× cheaper).
+A message the layouts do not cover (multiplexed, a field straddling bytes, overlapping signals) and a mapping
+with other names than the message's signals go to cantools itself.
 """
 
 from __future__ import annotations
