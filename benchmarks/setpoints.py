@@ -116,10 +116,8 @@ def main(argv: list[str] | None = None) -> int:
             for v in ("old", "new"):
                 rep.figure(f"{config}.{f}.{v}", runs[v][f], unit, old=OLD,
                            note="cantools strict encode" if v == "old" else "precompiled encoders")
-            if f != "heartbeat" or all(runs["old"][f]):
-                rep.figure(f"{config}.{f}.ratio.new_over_old",
-                           [a / b for a, b in zip(runs["new"][f], runs["old"][f], strict=True) if b], "x",
-                           note="same round")
+            rep.figure(f"{config}.{f}.ratio.new_over_old",
+                       [a / b for a, b in zip(runs["new"][f], runs["old"][f], strict=True)], "x", note="same round")
     rep.figure("machine.asyncio_50hz_pct", bare, "%", note="an asyncio task sleeping 20 ms at a time, nothing else")
     rep.table("the host's frames: cantools (old) vs precompiled encoders (new)")
     return 0

@@ -140,8 +140,8 @@ def test_the_bytes_and_the_refusals_equal_cantools(data):
 
 
 def test_in_range_values_are_encoded_not_refused():
-    """The hypothesis test would pass if both refused everything: every signal at its range's ends and at 0
-    (where inside) encodes, and decodes back to the value."""
+    """The hypothesis test would pass if both refused everything: every signal at its range's ends (0 where it
+    has none) encodes, and decodes back to the value."""
     for message in [m for m in DISTINCT if compile_encoder(m).fast and m.name != "WIDE"]:  # WIDE: on purpose
         for pick in (lambda s: s.minimum, lambda s: s.maximum):
             values = {s.name: pick(s) if pick(s) is not None else 0 for s in message.signals}

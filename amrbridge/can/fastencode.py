@@ -40,8 +40,6 @@ class Encoder:
     ``fast`` is False for the cantools fallback; ``source`` is the generated code."""
 
     message: str
-    names: tuple[str, ...]
-    length: int
     pack: Callable[[Mapping[str, float]], bytearray]
     fast: bool
     source: str | None
@@ -132,20 +130,19 @@ def compile_encoder(message: Message) -> Encoder:
     """Build the encoder of ``message``. Its ``pack(values)`` raises :class:`EncodeRefused` where cantools'
     strict ``encode`` raises EncodeError (a value out of range, a signal missing or unknown) or its bitstruct
     an OverflowError (raw bits), and the ValueError / OverflowError of cantools' own conversion (NaN, inf)."""
-    names = tuple(s.name for s in message.signals)
     generated = _generate(message)
     if generated is None:
-        return Encoder(message.name, names, message.length, _fallback(message), False, None)
+        return Encoder(message.name, _fallback(message), False, None)
     source, ns = generated
     exec(compile(source, f"<fastencode {message.name}>", "exec"), ns)  # noqa: S102
-    fast, slow, known = ns["_encode"], _fallback(message), frozenset(names)
+    fast, slow, known = ns["_encode"], _fallback(message), frozenset(s.name for s in message.signals)
 
     def pack(values: Mapping[str, float]) -> bytearray:
         if values.keys() != known:  # a signal missing or one the message lacks: cantools names it
             return slow(values)
         return fast(values)
 
-    return Encoder(message.name, names, message.length, pack, True, source)
+    return Encoder(message.name, pack, True, source)
 
 
 def _fallback(message: Message) -> Callable[[Mapping[str, float]], bytearray]:
