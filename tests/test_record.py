@@ -19,7 +19,8 @@ from amrbridge import bag, messages
 from amrbridge.cli import main
 from amrbridge.cli.record_cmd import Recorder
 from amrbridge.errors import ConfigError, ProtocolError
-from tests.helpers import ROOT, free_port, test_config
+from tests.helpers import ROOT, free_port, test_config, wait_for, wait_until
+from tests.test_ros2_wire import at_rest as bridge_at_rest
 
 mcap_reader = pytest.importorskip("mcap.reader")
 mcap_ros2 = pytest.importorskip("mcap_ros2.reader")
@@ -232,6 +233,7 @@ async def test_record_a_running_bridge(tmp_path):
             for _ in range(10):
                 pub.put(json.dumps({"vx": 0.0}))
                 await asyncio.sleep(0.05)
+            await wait_for(lambda: bridge_at_rest(bridge), 15, "the robot at rest")  # the last odom is the final pose
             await asyncio.sleep(0.5)
         finally:
             pub.undeclare()
@@ -288,11 +290,15 @@ def test_run_record_can_feeds_replay(tmp_path, suffix):
         for _ in range(20):
             pub.put(json.dumps({"vx": 0.0}))
             time.sleep(0.05)
+        # the last pose received is where the odometry ends only once the robot stands (on a loaded machine the
+        # ramp down can outlast the second of zeros): wait for poses at rest, not for a fixed time
+        at_rest = wait_until(lambda: len(poses) >= 3 and all(p["vx"] == 0 and p["wz"] == 0 for p in poses[-3:]), 15)
         session.close()
     finally:
         run.send_signal(signal.SIGINT)
         _, stderr = run.communicate(timeout=20)
     assert run.returncode == 0, stderr
+    assert at_rest, poses[-3:]
     assert poses and poses[-1]["x"] > 0.3
     out = subprocess.run([sys.executable, "-m", "amrbridge", "replay", "-c", str(robot), str(log), "-q"], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)

@@ -243,10 +243,11 @@ async def test_ros_cmd_vel_takes_the_json_path_refusals_and_counters_included():
             x_stop = bridge.estimator.pose.x
 
             # a flood: 3000 TwistStamped back to back. Latest wins (the rest is counted stale), and after it the
-            # timeout still stops the robot
-            payload = twist_stamped(0.3, 0, 0)
+            # timeout still stops the robot. Each is stamped as it is put: a header stamp is the command's age, and
+            # on a loaded machine the flood can last longer than cmd_vel_timeout (then its first stamp is too old
+            # to move the robot, rightly)
             for _ in range(3000):
-                peer.put(stamped_key, payload)
+                peer.put(stamped_key, twist_stamped(0.3, 0, 0))
             await wait_for(lambda: at_rest(bridge) and bridge.estimator.pose.x > x_stop + 0.01, 15,
                            "motion, then the stop after the flood")
             assert c.stale_commands > 0
